@@ -1,0 +1,180 @@
+"""The typed contract between a region proposal network and a refinement stage.
+
+This module is the only part of ``box_ops`` that needs torch; it lives here so that both the RPN
+package (``voxel_backbones``) and the refiner package (``roi_refiners``) can import it without
+depending on each other.
+
+Shapes (``B`` frames, ``K`` proposals per frame, ``M`` ground-truth boxes per frame, ``N`` points):
+
+``PointFeatures``  xyz (N, 3) metres, features (N, C), batch_index (N,) int64, stride: int
+``Proposals``      boxes (B, K, 7+), scores (B, K), labels (B, K) int64 0-based, valid (B, K) bool
+``RPNOutput``      proposals, features: Mapping[str, PointFeatures], losses: dict[str, Tensor]
+``GroundTruth``    boxes (B, M, 7+), labels (B, M) int64 0-based, valid (B, M) bool
+``RefinerOutput``  boxes (B, K, 7+), scores (B, K), labels (B, K), valid (B, K), losses
+``Detections``     one frame: boxes (n, 7+), scores (n,), labels (n,)
+
+Padding is explicit: a slot whose ``valid`` is False carries no meaning, whatever its values.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "PointFeatures",
+    "Proposals",
+    "RPNOutput",
+    "GroundTruth",
+    "RefinerOutput",
+    "Detections",
+    "FeatureSpec",
+    "check_feature_specs",
+]
+
+
+def _fail(cls: str, name: str, want: str, got: Tensor) -> None:
+    raise ValueError(f"{cls}.{name}: expected {want}, got shape {tuple(got.shape)} "
+                     f"dtype {got.dtype} device {got.device}")
+
+
+def _check_padded(cls: str, boxes: Tensor, scores: Tensor, labels: Tensor, valid: Tensor) -> None:
+    if boxes.ndim != 3 or boxes.shape[-1] < 7 or not boxes.is_floating_point():
+        _fail(cls, "boxes", "a float (B, K, >=7) tensor", boxes)
+    bk = tuple(boxes.shape[:2])
+    if tuple(scores.shape) != bk or not scores.is_floating_point():
+        _fail(cls, "scores", f"a float tensor of shape {bk}", scores)
+    if tuple(labels.shape) != bk or labels.dtype != torch.int64:
+        _fail(cls, "labels", f"an int64 tensor of shape {bk}", labels)
+    if tuple(valid.shape) != bk or valid.dtype != torch.bool:
+        _fail(cls, "valid", f"a bool tensor of shape {bk}", valid)
+    for name, t in (("scores", scores), ("labels", labels), ("valid", valid)):
+        if t.device != boxes.device:
+            _fail(cls, name, f"device {boxes.device} like boxes", t)
+
+
+@dataclass(frozen=True)
+class PointFeatures:
+    """A feature map read as a point set.
+
+    For a sparse voxel map, ``xyz`` are voxel centres in metres:
+    ``((w, h, d) + 0.5) * voxel_size * stride + range_min``.
+    """
+
+    xyz: Tensor  # (N, 3) float
+    features: Tensor  # (N, C) float
+    batch_index: Tensor  # (N,) int64, frame of each point, in [0, B)
+    stride: int  # down-sampling factor relative to the voxel grid (1 for raw points)
+
+    def __post_init__(self) -> None:
+        if self.xyz.ndim != 2 or self.xyz.shape[1] != 3 or not self.xyz.is_floating_point():
+            _fail("PointFeatures", "xyz", "a float (N, 3) tensor", self.xyz)
+        n = self.xyz.shape[0]
+        if self.features.ndim != 2 or self.features.shape[0] != n or not self.features.is_floating_point():
+            _fail("PointFeatures", "features", f"a float ({n}, C) tensor", self.features)
+        if tuple(self.batch_index.shape) != (n,) or self.batch_index.dtype != torch.int64:
+            _fail("PointFeatures", "batch_index", f"an int64 ({n},) tensor", self.batch_index)
+        for name in ("features", "batch_index"):
+            t = getattr(self, name)
+            if t.device != self.xyz.device:
+                _fail("PointFeatures", name, f"device {self.xyz.device} like xyz", t)
+        if not isinstance(self.stride, int) or self.stride < 1:
+            raise ValueError(f"PointFeatures.stride: expected a positive int, got {self.stride!r}")
+
+    @property
+    def channels(self) -> int:
+        return int(self.features.shape[1])
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+
+@dataclass(frozen=True)
+class Proposals:
+    boxes: Tensor  # (B, K, 7+)
+    scores: Tensor  # (B, K)
+    labels: Tensor  # (B, K) int64, 0-based
+    valid: Tensor  # (B, K) bool
+
+    def __post_init__(self) -> None:
+        _check_padded("Proposals", self.boxes, self.scores, self.labels, self.valid)
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.boxes.shape[0])
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    boxes: Tensor  # (B, M, 7+)
+    labels: Tensor  # (B, M) int64, 0-based
+    valid: Tensor  # (B, M) bool
+
+    def __post_init__(self) -> None:
+        _check_padded("GroundTruth", self.boxes, self.boxes.new_zeros(self.boxes.shape[:2]),
+                      self.labels, self.valid)
+
+
+@dataclass(frozen=True)
+class RPNOutput:
+    proposals: Proposals
+    features: Mapping[str, PointFeatures]
+    losses: dict[str, Tensor] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RefinerOutput:
+    boxes: Tensor  # (B, K, 7+)
+    scores: Tensor  # (B, K)
+    labels: Tensor  # (B, K) int64
+    valid: Tensor  # (B, K) bool
+    losses: dict[str, Tensor] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check_padded("RefinerOutput", self.boxes, self.scores, self.labels, self.valid)
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Final detections of one frame."""
+
+    boxes: Tensor  # (n, 7+)
+    scores: Tensor  # (n,)
+    labels: Tensor  # (n,) int64, 0-based
+
+    def __post_init__(self) -> None:
+        if self.boxes.ndim != 2 or self.boxes.shape[1] < 7:
+            _fail("Detections", "boxes", "a float (n, >=7) tensor", self.boxes)
+        n = self.boxes.shape[0]
+        if tuple(self.scores.shape) != (n,):
+            _fail("Detections", "scores", f"a ({n},) tensor", self.scores)
+        if tuple(self.labels.shape) != (n,) or self.labels.dtype != torch.int64:
+            _fail("Detections", "labels", f"an int64 ({n},) tensor", self.labels)
+
+    def __len__(self) -> int:
+        return int(self.boxes.shape[0])
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """What a refiner needs from one named feature map: its channel count."""
+
+    name: str
+    channels: int
+
+
+def check_feature_specs(needed: list[FeatureSpec], offered: Mapping[str, int]) -> None:
+    """Fail at model build time when an RPN does not offer the maps and channels a refiner needs.
+
+    ``offered`` maps feature-map names to channel counts (an RPN's ``feature_channels``).
+    """
+    for spec in needed:
+        if spec.name not in offered:
+            raise ValueError(f"refiner needs feature map {spec.name!r} ({spec.channels} channels); "
+                             f"the RPN offers {dict(offered)}")
+        if offered[spec.name] != spec.channels:
+            raise ValueError(f"refiner needs feature map {spec.name!r} with {spec.channels} channels; "
+                             f"the RPN offers {offered[spec.name]} (all offered: {dict(offered)})")
