@@ -1,3 +1,58 @@
-"""apro3d.box_ops — see the package README."""
+"""apro3d.box_ops — exact, fast rotated-box geometry for 3D detection.
+
+Boxes are ``(N, 7)`` ``[x, y, z, dx, dy, dz, heading]`` in the LiDAR frame (x forward, y left,
+z up), z at the box centre, heading counter-clockwise from +x. Every function accepts numpy arrays
+or torch tensors and returns the same kind on the same device.
+
+Names are resolved lazily so that ``import apro3d.box_ops`` stays cheap (no numba compile, no torch).
+"""
+
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
+
+_EXPORTS = {
+    # geometry
+    "corners": "geometry",
+    "bev_corners": "geometry",
+    "rotate_points_z": "geometry",
+    "points_to_box_frame": "geometry",
+    "limit_period": "geometry",
+    "enlarge": "geometry",
+    # overlap
+    "iou_bev": "iou",
+    "iou_bev_aligned": "iou",
+    "iou_3d": "iou",
+    "iou_3d_aligned": "iou",
+    "iou_2d": "iou",
+    # suppression
+    "nms_bev": "nms",
+    "multiclass_nms": "nms",
+    # points
+    "points_in_boxes": "points",
+    "points_in_boxes_mask": "points",
+    # box encodings
+    "ResidualCoder": "coders",
+    "PointResidualCoder": "coders",
+    # KITTI camera frames
+    "camera_to_lidar": "kitti_frames",
+    "lidar_to_camera": "kitti_frames",
+    "project_to_image": "kitti_frames",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'apro3d.box_ops' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)
