@@ -178,3 +178,37 @@ def check_feature_specs(needed: list[FeatureSpec], offered: Mapping[str, int]) -
         if offered[spec.name] != spec.channels:
             raise ValueError(f"refiner needs feature map {spec.name!r} with {spec.channels} channels; "
                              f"the RPN offers {offered[spec.name]} (all offered: {dict(offered)})")
+
+
+# --------------------------------------------------------------------------------------------
+# The two module protocols. They are documentation and static typing only (``typing.Protocol``);
+# implementations are plain ``torch.nn.Module`` subclasses.
+# --------------------------------------------------------------------------------------------
+
+from typing import Protocol, runtime_checkable  # noqa: E402
+
+
+@runtime_checkable
+class RPN(Protocol):
+    """A region proposal network.
+
+    ``points``: (N, 1 + F) float, column 0 the frame index in [0, batch_size), then x, y, z, features.
+    With ``gt`` given (training), ``RPNOutput.losses`` holds the RPN's own losses; proposals follow
+    the module's train/eval NMS settings according to ``self.training``.
+    """
+
+    #: names -> channel counts of the ``PointFeatures`` maps this RPN offers in ``RPNOutput.features``
+    feature_channels: Mapping[str, int]
+
+    def __call__(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> RPNOutput: ...
+
+
+@runtime_checkable
+class Refiner(Protocol):
+    """A second stage that refines an RPN's proposals from its feature maps."""
+
+    #: the feature maps (names and channels) this refiner reads; checked against
+    #: ``RPN.feature_channels`` by ``check_feature_specs`` when a detector is built
+    required_features: list[FeatureSpec]
+
+    def __call__(self, rpn_output: RPNOutput, gt: GroundTruth | None = None) -> RefinerOutput: ...
