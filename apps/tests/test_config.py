@@ -1,0 +1,101 @@
+"""Strict config loading: inheritance, overrides, typed validation with key paths."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import pytest
+import yaml
+from apro3d.app.config import ConfigError, apply_overrides, build, load_yaml, save_yaml, to_dict
+
+
+@dataclass(frozen=True)
+class Optim:
+    lr: float = 0.01
+    betas: tuple[float, float] = (0.95, 0.85)
+
+
+@dataclass(frozen=True)
+class Model:
+    name: Literal["second", "apro3d"]
+    classes: tuple[str, ...] = ("Car",)
+    layers: list[int] = field(default_factory=lambda: [5, 5])
+
+
+@dataclass(frozen=True)
+class Root:
+    model: Model
+    optim: Optim = Optim()
+    epochs: int = 1
+    tag: str | None = None
+    flag: bool = False
+
+
+def _write(path, data):
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_base_inheritance_merges_mappings_and_replaces_lists(tmp_path):
+    _write(tmp_path / "base.yaml", {"model": {"name": "second", "layers": [1, 2, 3], "classes": ["Car"]},
+                                    "optim": {"lr": 0.1}, "epochs": 3})
+    child = _write(tmp_path / "child.yaml", {"_base_": "base.yaml", "model": {"layers": [7]},
+                                             "optim": {"betas": [0.9, 0.8]}})
+    data = load_yaml(child)
+    assert data == {"model": {"name": "second", "layers": [7], "classes": ["Car"]},
+                    "optim": {"lr": 0.1, "betas": [0.9, 0.8]}, "epochs": 3}
+    cfg = build(Root, data)
+    assert cfg.model.layers == [7] and cfg.optim == Optim(lr=0.1, betas=(0.9, 0.8)) and cfg.epochs == 3
+
+
+def test_only_one_base_level(tmp_path):
+    _write(tmp_path / "a.yaml", {"epochs": 1})
+    _write(tmp_path / "b.yaml", {"_base_": "a.yaml"})
+    c = _write(tmp_path / "c.yaml", {"_base_": "b.yaml"})
+    with pytest.raises(ConfigError, match="one level"):
+        load_yaml(c)
+
+
+def test_unknown_key_names_its_path():
+    with pytest.raises(ConfigError, match=r"model\.'?depth"):
+        build(Root, {"model": {"name": "second", "depth": 3}})
+    with pytest.raises(ConfigError, match="unknown key 'epoch'"):
+        build(Root, {"model": {"name": "second"}, "epoch": 3})
+
+
+def test_missing_and_mistyped_keys():
+    with pytest.raises(ConfigError, match="missing key 'model'"):
+        build(Root, {})
+    with pytest.raises(ConfigError, match="missing key 'model.name'"):
+        build(Root, {"model": {}})
+    with pytest.raises(ConfigError, match=r"epochs: expected an integer, got 1\.5"):
+        build(Root, {"model": {"name": "second"}, "epochs": 1.5})
+    with pytest.raises(ConfigError, match=r"model\.name: expected one of"):
+        build(Root, {"model": {"name": "pointpillars"}})
+    with pytest.raises(ConfigError, match=r"optim\.betas: expected a list of 2 items"):
+        build(Root, {"model": {"name": "second"}, "optim": {"betas": [1.0]}})
+    with pytest.raises(ConfigError, match=r"model\.layers\[1\]: expected an integer"):
+        build(Root, {"model": {"name": "second", "layers": [1, "x"]}})
+    with pytest.raises(ConfigError, match="flag: expected true or false"):
+        build(Root, {"model": {"name": "second"}, "flag": 1})
+
+
+def test_overrides_are_typed_and_must_exist():
+    data = {"model": {"name": "second"}, "optim": {"lr": 0.01}, "epochs": 1}
+    out = apply_overrides(data, ["optim.lr=0.5", "epochs=4", "model.name=apro3d"])
+    assert out["optim"]["lr"] == 0.5 and out["epochs"] == 4 and data["optim"]["lr"] == 0.01
+    assert build(Root, out).model.name == "apro3d"
+    with pytest.raises(ConfigError, match="unknown key 'optim.momentum'"):
+        apply_overrides(data, ["optim.momentum=0.9"])
+    with pytest.raises(ConfigError, match="expected key=value"):
+        apply_overrides(data, ["epochs"])
+
+
+def test_round_trip_through_yaml(tmp_path):
+    cfg = build(Root, {"model": {"name": "apro3d", "classes": ["Car", "Cyclist"]}, "tag": "x"})
+    save_yaml(cfg, tmp_path / "out" / "resolved.yaml")
+    again = build(Root, load_yaml(tmp_path / "out" / "resolved.yaml"))
+    assert again == cfg
+    assert to_dict(cfg)["model"]["classes"] == ["Car", "Cyclist"]
+    assert not list((tmp_path / "out").glob("*.tmp"))
