@@ -7,6 +7,7 @@ from typing import Literal
 
 import pytest
 import yaml
+
 from apro3d.app.config import ConfigError, apply_overrides, build, load_yaml, save_yaml, to_dict
 
 

@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+
 from apro3d.app.optim import OptimConfig, build_optimizer
 
 

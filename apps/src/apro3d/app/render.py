@@ -126,7 +126,8 @@ def render_glb(
         raise ValueError(f"points: expected shape (N, >=3), got {pts.shape}")
     scene = trimesh.Scene()
     if len(pts):
-        scene.add_geometry(trimesh.PointCloud(pts[:, :3], colors=np.tile([200, 200, 200, 255], (len(pts), 1))),
+        grey = np.tile([200, 200, 200, 255], (len(pts), 1))
+        scene.add_geometry(trimesh.PointCloud(pts[:, :3], colors=grey),
                            node_name="points")
     for name, boxes, colour in (("gt", gt_boxes, GT_COLOUR), ("pred", pred_boxes, PRED_COLOUR)):
         if boxes is None or len(boxes) == 0:
