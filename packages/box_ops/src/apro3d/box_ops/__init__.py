@@ -36,9 +36,13 @@ _EXPORTS = {
     # box encodings
     "ResidualCoder": "coders",
     "PointResidualCoder": "coders",
+    "ResidualCoderConfig": "coders",
+    "PointResidualCoderConfig": "coders",
     # KITTI camera frames
     "camera_to_lidar": "kitti_frames",
     "lidar_to_camera": "kitti_frames",
+    "lidar_points_to_rect": "kitti_frames",
+    "rect_points_to_lidar": "kitti_frames",
     "project_to_image": "kitti_frames",
 }
 

@@ -77,7 +77,7 @@ def check_array(
             raise ValueError(f"{name}: expected dtype float32 or float64, got {describe(x)}")
         n = x.numel() if is_torch(x) else x.size
         if finite and n:
-            bad = not bool((x.isfinite().all() if is_torch(x) else np.isfinite(x).all()))
+            bad = not bool(x.isfinite().all() if is_torch(x) else np.isfinite(x).all())
             if bad:
                 raise ValueError(f"{name}: expected finite values, got NaN or inf in {describe(x)}")
 
@@ -130,3 +130,37 @@ def common_float_dtype(*arrays: Any) -> np.dtype:
         if str(a.dtype).endswith("float64"):
             return np.dtype(np.float64)
     return np.dtype(np.float32)
+
+
+def namespace(x: Any):
+    """The array module for ``x``: ``torch`` for tensors, ``numpy`` otherwise.
+
+    The elementwise geometry is written once against the names numpy and torch share
+    (``cos``, ``sin``, ``arctan2``, ``stack(axis=)``, ``concatenate(axis=)``, ...), so torch inputs
+    keep their device and autograd graph.
+    """
+    if is_torch(x):
+        import torch
+
+        return torch
+    return np
+
+
+def const_like(values: Any, ref: Any) -> Any:
+    """``values`` (nested lists / numpy) as an array of ``ref``'s kind, float dtype and device."""
+    if is_torch(ref):
+        import torch
+
+        return torch.as_tensor(np.asarray(values), dtype=ref.dtype, device=ref.device)
+    return np.asarray(values, dtype=ref.dtype)
+
+
+def check_scalar_or_array(x: Any, name: str) -> None:
+    """A python/numpy real number, or a float numpy array / torch tensor of any shape, all finite."""
+    if isinstance(x, bool):
+        raise ValueError(f"{name}: expected a real number or float array, got bool")
+    if isinstance(x, (int, float, np.integer, np.floating)):
+        if not np.isfinite(float(x)):
+            raise ValueError(f"{name}: expected a finite value, got {x!r}")
+        return
+    check_array(x, name, (None,) * getattr(x, "ndim", 0))
