@@ -1,0 +1,160 @@
+"""Exact intersection-over-union of rotated 3D boxes (BEV and 3D) and of axis-aligned image boxes.
+
+Boxes are ``(N, >=7)`` ``[x, y, z, dx, dy, dz, heading, ...]`` (LiDAR frame, z at the centre,
+heading counter-clockwise from +x); trailing columns are ignored. The rotated-rectangle
+intersection is exact: convex clipping computed in float64 whatever the input dtype, returned in
+the input dtype (float64 if either input is float64).
+
+- BEV IoU: area(A ∩ B) / area(A ∪ B) of the footprints ``(x, y, dx, dy, heading)``.
+- 3D IoU: BEV intersection × overlap of the z extents, over the union of the volumes.
+
+numpy in → numpy out; torch in → torch out on the same device. CPU inputs run numba kernels on all
+cores (``numba.set_num_threads`` controls how many); CUDA tensors run numba.cuda kernels on torch's
+current stream with no copy to the host. Results are not differentiable.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ._arrays import check_array, check_boxes, check_same_kind, common_float_dtype, describe, is_cuda, is_torch
+
+# Below this many pairs the serial kernel wins: waking the thread pool costs more than the work.
+_SERIAL_PAIRS = 40_000
+
+
+def _cpu_view(x: Any) -> np.ndarray:
+    if is_torch(x):
+        x = x.detach().numpy()
+    return np.ascontiguousarray(x)
+
+
+def _wrap(out: np.ndarray, ref: Any) -> Any:
+    if is_torch(ref):
+        import torch
+
+        return torch.from_numpy(out)
+    return out
+
+
+def _check_pair(a: Any, b: Any, aligned: bool) -> None:
+    check_boxes(a, "a")
+    check_boxes(b, "b")
+    check_same_kind(a=a, b=b)
+    if aligned and a.shape[0] != b.shape[0]:
+        raise ValueError(f"b: expected as many boxes as a ({a.shape[0]}) for an aligned IoU, got {describe(b)}")
+
+
+def _torch_dtype(np_dtype: np.dtype):
+    import torch
+
+    return torch.float64 if np_dtype == np.float64 else torch.float32
+
+
+def _pairwise(a: Any, b: Any, use_z: bool) -> Any:
+    _check_pair(a, b, aligned=False)
+    dtype = common_float_dtype(a, b)
+    n, m = a.shape[0], b.shape[0]
+    if is_cuda(a):
+        import torch
+
+        from . import _iou_cuda
+
+        out = torch.zeros((n, m), dtype=_torch_dtype(dtype), device=a.device)
+        _iou_cuda.launch_torch(_iou_cuda.iou_matrix, (a, b), out, use_z)
+        return out
+    from . import _iou_cpu
+
+    out = np.zeros((n, m), dtype=dtype)
+    kernel = _iou_cpu.iou_matrix_serial if n * m <= _SERIAL_PAIRS else _iou_cpu.iou_matrix
+    kernel(_cpu_view(a), _cpu_view(b), out, use_z)
+    return _wrap(out, a)
+
+
+def _aligned(a: Any, b: Any, use_z: bool) -> Any:
+    _check_pair(a, b, aligned=True)
+    dtype = common_float_dtype(a, b)
+    n = a.shape[0]
+    if is_cuda(a):
+        import torch
+
+        from . import _iou_cuda
+
+        out = torch.zeros((n,), dtype=_torch_dtype(dtype), device=a.device)
+        _iou_cuda.launch_torch(_iou_cuda.iou_aligned, (a, b), out, use_z)
+        return out
+    from . import _iou_cpu
+
+    out = np.zeros((n,), dtype=dtype)
+    _iou_cpu.iou_aligned(_cpu_view(a), _cpu_view(b), out, use_z)
+    return _wrap(out, a)
+
+
+def iou_bev(a: Any, b: Any) -> Any:
+    """Pairwise bird's-eye-view IoU of rotated boxes.
+
+    a: (N, >=7) float, b: (M, >=7) float, same array kind and device.
+    Returns (N, M) float in [0, 1].
+    """
+    return _pairwise(a, b, use_z=False)
+
+
+def iou_3d(a: Any, b: Any) -> Any:
+    """Pairwise 3D IoU of rotated (about z) boxes: BEV intersection × z overlap / union of volumes.
+
+    a: (N, >=7) float, b: (M, >=7) float. Returns (N, M) float in [0, 1].
+    """
+    return _pairwise(a, b, use_z=True)
+
+
+def iou_bev_aligned(a: Any, b: Any) -> Any:
+    """BEV IoU of corresponding boxes: a (N, >=7), b (N, >=7) → (N,) with IoU(a[i], b[i])."""
+    return _aligned(a, b, use_z=False)
+
+
+def iou_3d_aligned(a: Any, b: Any) -> Any:
+    """3D IoU of corresponding boxes: a (N, >=7), b (N, >=7) → (N,) with IoU(a[i], b[i])."""
+    return _aligned(a, b, use_z=True)
+
+
+def _check_boxes_2d(x: Any, name: str) -> None:
+    check_array(x, name, (None, 4))
+    if x.shape[0]:
+        w = x[:, 2] - x[:, 0]
+        h = x[:, 3] - x[:, 1]
+        bad = (w <= 0) | (h <= 0)
+        if bool(bad.any()):
+            row = int(np.nonzero(bad.cpu().numpy() if is_torch(bad) else bad)[0][0])
+            box = (x[row].tolist())
+            raise ValueError(f"{name}: expected x2 > x1 and y2 > y1 (positive width and height), "
+                             f"got {box} in row {row}")
+
+
+def iou_2d(a: Any, b: Any) -> Any:
+    """Pairwise IoU of axis-aligned image boxes.
+
+    a: (N, 4), b: (M, 4) float ``[x1, y1, x2, y2]`` with x2 > x1, y2 > y1, in continuous
+    coordinates: width is ``x2 - x1`` (no "+1 pixel" convention of the old KITTI/VOC code).
+    Returns (N, M) float in [0, 1].
+    """
+    _check_boxes_2d(a, "a")
+    _check_boxes_2d(b, "b")
+    check_same_kind(a=a, b=b)
+    dtype = common_float_dtype(a, b)
+    n, m = a.shape[0], b.shape[0]
+    if is_cuda(a):
+        import torch
+
+        from . import _iou_cuda
+
+        out = torch.zeros((n, m), dtype=_torch_dtype(dtype), device=a.device)
+        _iou_cuda.launch_torch(_iou_cuda.iou_2d, (a, b), out)
+        return out
+    from . import _iou_cpu
+
+    out = np.zeros((n, m), dtype=dtype)
+    if n and m:
+        _iou_cpu.iou_2d_matrix(_cpu_view(a), _cpu_view(b), out)
+    return _wrap(out, a)
