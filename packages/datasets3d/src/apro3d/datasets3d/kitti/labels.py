@@ -159,6 +159,10 @@ def parse_label_line(line: str, *, source: str | PathLike | None = None, line_no
 def parse_label_lines(lines: Sequence[str], *, source: str | PathLike | None = None,
                       require_score: bool = False) -> KittiLabels:
     """Parse the lines of one file (blank lines are skipped; line numbers count from 1)."""
+    fast = _parse_uniform(lines, require_score)
+    if fast is not None:
+        return fast
+    # Slow path: line by line, so that the first bad line is named in the error.
     rows = []
     for i, line in enumerate(lines, start=1):
         if not line.strip():
@@ -177,6 +181,37 @@ def parse_label_lines(lines: Sequence[str], *, source: str | PathLike | None = N
         location=np.array(loc, dtype=np.float64).reshape(-1, 3),
         rotation_y=np.array(ry, dtype=np.float64),
         score=np.array(score, dtype=np.float64),
+    )
+
+
+def _parse_uniform(lines: Sequence[str], require_score: bool) -> KittiLabels | None:
+    """Vectorised parse of a well-formed file (every line the same field count, all numbers
+    finite, integer occlusion); ``None`` whenever anything is off, so that the caller's line-by-line
+    parser finds and names the problem. Evaluating the 3769-frame val split reads 7538 files."""
+    rows = [t for t in (ln.split() for ln in lines) if t]
+    if not rows:
+        return KittiLabels.empty()
+    n = len(rows[0])
+    if n not in ((RESULT_FIELDS,) if require_score else (LABEL_FIELDS, RESULT_FIELDS)):
+        return None
+    if any(len(t) != n for t in rows):
+        return None
+    try:
+        nums = np.array([t[1:] for t in rows], dtype=np.float64)
+    except ValueError:
+        return None
+    if not np.isfinite(nums).all() or (nums[:, 1] != np.floor(nums[:, 1])).any():
+        return None
+    return KittiLabels(
+        type=np.array([t[0] for t in rows], dtype=str),
+        truncated=nums[:, 0].copy(),
+        occluded=nums[:, 1].astype(np.int64),
+        alpha=nums[:, 2].copy(),
+        bbox=nums[:, 3:7].copy(),
+        dimensions=nums[:, 7:10].copy(),
+        location=nums[:, 10:13].copy(),
+        rotation_y=nums[:, 13].copy(),
+        score=nums[:, 14].copy() if n == RESULT_FIELDS else np.full(len(rows), np.nan),
     )
 
 
