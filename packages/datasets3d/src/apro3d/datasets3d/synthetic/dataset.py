@@ -1,0 +1,123 @@
+"""Write seeded synthetic scenes as a complete KITTI-format dataset.
+
+``generate_frame(seed, index)`` draws scene ``index`` of ``seed`` (independent of how many frames
+are generated, so frame 7 of seed 0 is always the same), sweeps the LiDAR from the default pose and
+labels what it sees; ``generate_dataset`` writes the KITTI layout::
+
+    OUT/training/velodyne/000000.bin   float32 x, y, z, intensity
+    OUT/training/label_2/000000.txt    KITTI labels (camera frame, 2 decimals, DontCare last)
+    OUT/training/calib/000000.txt      a KITTI-like synthetic calibration
+    OUT/ImageSets/{train,val,trainval}.txt
+    OUT/image_shapes.json              image size per frame (there are no images)
+    OUT/synthetic.json                 seed and generator settings
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from apro3d.datasets3d._io import write_bytes_atomic, write_text_atomic
+from apro3d.datasets3d.kitti.calibration import Calibration
+from apro3d.datasets3d.kitti.labels import format_label_lines
+from apro3d.datasets3d.synthetic.labelling import SyntheticLabels, label_objects, synthetic_calibration
+from apro3d.datasets3d.synthetic.lidar import LidarConfig, scan
+from apro3d.datasets3d.synthetic.scene import Scene, SceneConfig, sample_scene
+
+__all__ = ["SyntheticFrame", "generate_frame", "generate_dataset", "IMAGE_SHAPE"]
+
+IMAGE_SHAPE = (375, 1242)  # (height, width) of the synthetic camera 2
+
+
+@dataclass(frozen=True)
+class SyntheticFrame:
+    """points: (N, 4) float32 LiDAR frame; hit_id: (N,) int32 scene object of each point (-1 ground);
+    scene: the world; sensor_pose: (4, 4) world ← LiDAR; calib; labels: what the label file says."""
+
+    points: np.ndarray
+    hit_id: np.ndarray
+    scene: Scene
+    sensor_pose: np.ndarray
+    calib: Calibration
+    labels: SyntheticLabels
+
+
+def _frame_rng(seed: int, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
+
+
+def generate_frame(seed: int, index: int, scene_config: SceneConfig | None = None,
+                   lidar_config: LidarConfig | None = None,
+                   image_shape: tuple[int, int] = IMAGE_SHAPE) -> SyntheticFrame:
+    """Scene ``index`` of ``seed``, swept from the default sensor pose and labelled."""
+    rng = _frame_rng(seed, index)
+    scene = sample_scene(rng, scene_config)
+    lidar = lidar_config or LidarConfig.hdl64e()
+    pose = scene.default_sensor_pose()
+    points, hit_id, cast = scan(scene.triangles(), pose, lidar, rng,
+                                np.array([o.reflectivity for o in scene.objects]), scene.ground_reflectivity)
+    inv = np.linalg.inv(pose)
+    boxes = np.array([o.box for o in scene.objects], dtype=np.float64).reshape(-1, 7)
+    boxes_lidar = boxes.copy()
+    boxes_lidar[:, :3] = boxes[:, :3] @ inv[:3, :3].T + inv[:3, 3]  # the default pose has no rotation
+    vertices = [np.asarray(m.vertices) @ inv[:3, :3].T + inv[:3, 3] for m in scene.meshes()]
+    num_points = np.bincount(hit_id[hit_id >= 0], minlength=len(scene.objects))
+    calib = synthetic_calibration(image_shape=image_shape)
+    labels = label_objects(boxes_lidar, [o.label for o in scene.objects], vertices, num_points,
+                           cast.crossing, cast.first, calib, image_shape)
+    order = np.argsort(labels.labels.type == "DontCare", kind="stable")  # KITTI lists DontCare last
+    labels = SyntheticLabels(labels.labels[order], labels.boxes[order], labels.object_index[order],
+                             labels.num_points[order], labels.visible_fraction[order])
+    return SyntheticFrame(points, hit_id, scene, pose, calib, labels)
+
+
+def _check_count(value, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def generate_dataset(out: str | os.PathLike, frames: int, seed: int = 0, val_frames: int = 0, *,
+                     scene_config: SceneConfig | None = None, lidar_config: LidarConfig | None = None,
+                     overwrite: bool = False) -> Path:
+    """Write ``frames`` synthetic frames in the KITTI layout under ``out``; return ``out``.
+
+    The last ``val_frames`` frames form ``ImageSets/val.txt``, the others ``train.txt``.
+    An existing ``out/training`` is an error unless ``overwrite`` (then files are replaced).
+    """
+    frames = _check_count(frames, "frames", 1)
+    val_frames = _check_count(val_frames, "val_frames", 0)
+    seed = _check_count(seed, "seed", 0)
+    if val_frames > frames:
+        raise ValueError(f"val_frames: expected at most frames={frames}, got {val_frames}")
+    out = Path(out)
+    if (out / "training").exists() and not overwrite:
+        raise ValueError(f"out: {out / 'training'} already exists (pass overwrite=True to replace it)")
+    dirs = {k: out / "training" / k for k in ("velodyne", "label_2", "calib")}
+    for d in (*dirs.values(), out / "ImageSets"):
+        d.mkdir(parents=True, exist_ok=True)
+    lidar = lidar_config or LidarConfig.hdl64e()
+    scene_cfg = scene_config or SceneConfig()
+    ids = [f"{i:06d}" for i in range(frames)]
+    shapes = {}
+    for i, frame_id in enumerate(ids):
+        f = generate_frame(seed, i, scene_cfg, lidar)
+        write_bytes_atomic(dirs["velodyne"] / f"{frame_id}.bin",
+                           np.ascontiguousarray(f.points, "<f4").tobytes())
+        lines = format_label_lines(f.labels.labels)
+        write_text_atomic(dirs["label_2"] / f"{frame_id}.txt", "".join(line + "\n" for line in lines))
+        f.calib.write(dirs["calib"] / f"{frame_id}.txt")
+        shapes[f"training/{frame_id}"] = {"source": "synthetic camera 2",
+                                          "width_height": [IMAGE_SHAPE[1], IMAGE_SHAPE[0]]}
+    n_train = frames - val_frames
+    for name, part in (("train", ids[:n_train]), ("val", ids[n_train:]), ("trainval", ids)):
+        write_text_atomic(out / "ImageSets" / f"{name}.txt", "".join(i + "\n" for i in part))
+    write_text_atomic(out / "image_shapes.json", json.dumps(shapes, indent=1) + "\n")
+    meta = {"generator": "apro3d.datasets3d.synthetic", "seed": seed, "frames": frames,
+            "val_frames": val_frames, "scene_config": asdict(scene_cfg), "lidar_config": asdict(lidar)}
+    write_text_atomic(out / "synthetic.json", json.dumps(meta, indent=1) + "\n")
+    return out
