@@ -233,18 +233,23 @@ def nms_reduce(mask, max_keep: int, removed, keep, count, stream=0, threads: int
     _kernels()["nms_reduce"][1, threads, stream](mask, int(max_keep), removed, keep, count)
 
 
-def launch_torch(launcher, inputs, out, *args) -> None:
-    """Run ``launcher(*inputs, out, *args, stream=...)`` on CUDA torch tensors, zero-copy.
+def launch_torch(launcher, *args) -> None:
+    """Run ``launcher(*args, stream=...)`` with every torch tensor in ``args`` passed zero-copy.
 
-    The arrays are handed over through ``__cuda_array_interface__`` without the interface's
-    stream synchronisation: the kernel is queued on torch's current stream of the tensors' device,
-    which already orders it after whatever produced them.
+    Tensors are handed over through ``__cuda_array_interface__`` without the interface's stream
+    synchronisation: the kernel is queued on torch's current stream of the tensors' device, which
+    already orders it after whatever produced them. Outputs must be contiguous tensors (they are
+    written in place).
     """
     import torch
     from numba import cuda
 
-    device = out.device
-    with cuda.gpus[device.index if device.index is not None else torch.cuda.current_device()]:
+    device = next(a.device for a in args if isinstance(a, torch.Tensor))
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    with cuda.gpus[index]:
         stream = cuda.external_stream(torch.cuda.current_stream(device).cuda_stream)
-        arrays = [cuda.as_cuda_array(t.detach().contiguous(), sync=False) for t in inputs]
-        launcher(*arrays, cuda.as_cuda_array(out, sync=False), *args, stream=stream)
+        converted = [
+            cuda.as_cuda_array(a.detach().contiguous(), sync=False) if isinstance(a, torch.Tensor) else a
+            for a in args
+        ]
+        launcher(*converted, stream=stream)

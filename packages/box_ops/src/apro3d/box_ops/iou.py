@@ -19,7 +19,15 @@ from typing import Any
 
 import numpy as np
 
-from ._arrays import check_array, check_boxes, check_same_kind, common_float_dtype, describe, is_cuda, is_torch
+from ._arrays import (
+    check_array,
+    check_boxes,
+    check_same_kind,
+    common_float_dtype,
+    describe,
+    is_cuda,
+    is_torch,
+)
 
 # Below this many pairs the serial kernel wins: waking the thread pool costs more than the work.
 _SERIAL_PAIRS = 40_000
@@ -44,7 +52,8 @@ def _check_pair(a: Any, b: Any, aligned: bool) -> None:
     check_boxes(b, "b")
     check_same_kind(a=a, b=b)
     if aligned and a.shape[0] != b.shape[0]:
-        raise ValueError(f"b: expected as many boxes as a ({a.shape[0]}) for an aligned IoU, got {describe(b)}")
+        raise ValueError(f"b: expected as many boxes as a ({a.shape[0]}) for an aligned IoU, "
+                         f"got {describe(b)}")
 
 
 def _torch_dtype(np_dtype: np.dtype):
@@ -63,7 +72,7 @@ def _pairwise(a: Any, b: Any, use_z: bool) -> Any:
         from . import _iou_cuda
 
         out = torch.zeros((n, m), dtype=_torch_dtype(dtype), device=a.device)
-        _iou_cuda.launch_torch(_iou_cuda.iou_matrix, (a, b), out, use_z)
+        _iou_cuda.launch_torch(_iou_cuda.iou_matrix, a, b, out, use_z)
         return out
     from . import _iou_cpu
 
@@ -83,7 +92,7 @@ def _aligned(a: Any, b: Any, use_z: bool) -> Any:
         from . import _iou_cuda
 
         out = torch.zeros((n,), dtype=_torch_dtype(dtype), device=a.device)
-        _iou_cuda.launch_torch(_iou_cuda.iou_aligned, (a, b), out, use_z)
+        _iou_cuda.launch_torch(_iou_cuda.iou_aligned, a, b, out, use_z)
         return out
     from . import _iou_cpu
 
@@ -150,7 +159,7 @@ def iou_2d(a: Any, b: Any) -> Any:
         from . import _iou_cuda
 
         out = torch.zeros((n, m), dtype=_torch_dtype(dtype), device=a.device)
-        _iou_cuda.launch_torch(_iou_cuda.iou_2d, (a, b), out)
+        _iou_cuda.launch_torch(_iou_cuda.iou_2d, a, b, out)
         return out
     from . import _iou_cpu
 
