@@ -1,3 +1,46 @@
-"""apro3d.roi_refiners — see the package README."""
+"""apro3d.roi_refiners — refinement stages for any RPN that fulfils the typed contract of
+``apro3d.box_ops.structures``; first of them APRO3D-Net's ROI Feature Encoder.
+
+Names are resolved lazily so that ``import apro3d.roi_refiners`` stays cheap (no torch import, no
+numba compile).
+"""
+
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
+
+_EXPORTS = {
+    "RoiFeatureEncoder": "roi_feature_encoder",
+    "RoiFeatureEncoderConfig": "roi_feature_encoder",
+    "PoolSource": "roi_feature_encoder",
+    "RoiTargetConfig": "target_sampler",
+    "RoiTargetSampler": "target_sampler",
+    "RefinementLossConfig": "losses",
+    "AuxiliaryPointHead": "point_head",
+    "AuxiliaryPointHeadConfig": "point_head",
+    "PostProcessConfig": "postprocess",
+    "select_detections": "postprocess",
+    "VectorAttention": "attention",
+    "MultiHeadAttention": "attention",
+    "AttentionModule": "attention_module",
+    "pool_points": "pooling",
+    "PooledPoints": "pooling",
+    "from_apro3d_official": "convert",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'apro3d.roi_refiners' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)

@@ -1,0 +1,70 @@
+"""Multi-scale schemes (paper Alg. 1): how Attention Modules visit the pooled sources.
+
+``sequential``   one module per source, visited in the configured order (coarse to fine); the
+                 whole sweep is repeated ``repetitions`` times with separate weights.
+``all_at_once``  the pooled points of all sources are concatenated; a stack of ``depth`` modules
+                 each attends to all of them.
+Drop-path rises linearly from 0 to ``max_drop_path`` over all the modules.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .attention_module import AttentionModule
+
+__all__ = ["SCHEMES", "SequentialScheme", "AllAtOnceScheme", "drop_path_schedule"]
+
+SCHEMES = ("sequential", "all_at_once")
+
+# pooled source -> (point features projected to d_a (R, M, d), position MLP input (R, M, D) or None)
+Pooled = dict[str, tuple[Tensor, Tensor | None]]
+
+
+def drop_path_schedule(n: int, max_drop_path: float) -> list[float]:
+    """``n`` probabilities rising linearly from 0 to ``max_drop_path`` (``[max]`` for n = 1)."""
+    if n == 1:
+        return [float(max_drop_path)]
+    return torch.linspace(0.0, max_drop_path, n, dtype=torch.float64).tolist()
+
+
+class SequentialScheme(nn.Module):
+    def __init__(self, sources: Sequence[str], repetitions: int, max_drop_path: float,
+                 make_module: Callable[[float], AttentionModule]):
+        super().__init__()
+        if repetitions < 1:
+            raise ValueError(f"repetitions: expected >= 1, got {repetitions}")
+        self.sources = list(sources)
+        probs = drop_path_schedule(len(self.sources) * repetitions, max_drop_path)
+        n = len(self.sources)
+        self.sweeps = nn.ModuleList(
+            nn.ModuleList(make_module(probs[i * n + j]) for j in range(n)) for i in range(repetitions)
+        )
+
+    def forward(self, roi: Tensor, pooled: Pooled) -> Tensor:
+        for sweep in self.sweeps:
+            for src, module in zip(self.sources, sweep, strict=True):
+                feats, pos = pooled[src]
+                roi = module(roi, feats, pos)
+        return roi
+
+
+class AllAtOnceScheme(nn.Module):
+    def __init__(self, sources: Sequence[str], depth: int, max_drop_path: float,
+                 make_module: Callable[[float], AttentionModule]):
+        super().__init__()
+        if depth < 1:
+            raise ValueError(f"depth: expected >= 1, got {depth}")
+        self.sources = list(sources)
+        self.stack = nn.ModuleList(make_module(p) for p in drop_path_schedule(depth, max_drop_path))
+
+    def forward(self, roi: Tensor, pooled: Pooled) -> Tensor:
+        feats = torch.cat([pooled[s][0] for s in self.sources], dim=1)
+        pos_list = [pooled[s][1] for s in self.sources]
+        pos = None if pos_list[0] is None else torch.cat(pos_list, dim=1)
+        for module in self.stack:
+            roi = module(roi, feats, pos)
+        return roi
