@@ -217,6 +217,9 @@ def _mask_cpu(points, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, ce
 
 def _run_cpu(points_np: np.ndarray, params: np.ndarray, mask: bool) -> np.ndarray:
     n, m = points_np.shape[0], params.shape[0]
+    if not points_np.flags.c_contiguous:
+        # one compiled layout per dtype; strided views (e.g. a column slice) are rare here
+        points_np = np.ascontiguousarray(points_np)
     if mask:
         out = np.zeros((n, m), dtype=np.bool_)
     else:
@@ -233,62 +236,6 @@ def _run_cpu(points_np: np.ndarray, params: np.ndarray, mask: bool) -> np.ndarra
 # CUDA kernels (compiled on first use)
 # ------------------------------------------------------------------------------------------------
 
-_cuda_kernels: dict[str, Any] = {}
-
-
-def _get_cuda_kernels() -> dict[str, Any]:
-    if _cuda_kernels:
-        return _cuda_kernels
-    from numba import cuda
-
-    @cuda.jit(device=True, inline=True)
-    def inside(px, py, pz, params, j):
-        dz = pz - params[j, 2]
-        if abs(dz) > params[j, 5]:
-            return False
-        dx = px - params[j, 0]
-        dy = py - params[j, 1]
-        c = params[j, 6]
-        s = params[j, 7]
-        lx = dx * c + dy * s
-        if abs(lx) > params[j, 3]:
-            return False
-        ly = dy * c - dx * s
-        return abs(ly) <= params[j, 4]
-
-    @cuda.jit
-    def first_box(points, params, out):
-        i = cuda.grid(1)
-        if i >= points.shape[0]:
-            return
-        px = numba.float64(points[i, 0])
-        py = numba.float64(points[i, 1])
-        pz = numba.float64(points[i, 2])
-        found = -1
-        for j in range(params.shape[0]):
-            if inside(px, py, pz, params, j):
-                found = j
-                break
-        out[i] = found
-
-    @cuda.jit
-    def mask(points, params, out):
-        i = cuda.grid(1)
-        if i >= points.shape[0]:
-            return
-        px = numba.float64(points[i, 0])
-        py = numba.float64(points[i, 1])
-        pz = numba.float64(points[i, 2])
-        for j in range(params.shape[0]):
-            out[i, j] = 1 if inside(px, py, pz, params, j) else 0
-
-    _cuda_kernels.update(first_box=first_box, mask=mask)
-    return _cuda_kernels
-
-
-_THREADS = 256
-
-
 def launch_points_in_boxes_cuda(points, params, out, *, mask: bool, stream=0) -> None:
     """Run the CUDA kernel on numba device arrays (or anything with ``__cuda_array_interface__``).
 
@@ -296,12 +243,9 @@ def launch_points_in_boxes_cuda(points, params, out, *, mask: bool, stream=0) ->
     out (P,) int64 for the first containing box, or (P, M) uint8 (0/1) when ``mask``.
     Separate from the torch entry point so that it runs under ``NUMBA_ENABLE_CUDASIM=1``.
     """
-    n = points.shape[0]
-    if n == 0:
-        return
-    kernel = _get_cuda_kernels()["mask" if mask else "first_box"]
-    blocks = (n + _THREADS - 1) // _THREADS
-    kernel[blocks, _THREADS, stream](points, params, out)
+    from . import _points_cuda  # imports numba.cuda: first use only
+
+    _points_cuda.launch(points, params, out, mask=mask, stream=stream)
 
 
 def _run_cuda(points: Any, boxes: Any, extra: np.ndarray, mask: bool) -> Any:
@@ -310,16 +254,20 @@ def _run_cuda(points: Any, boxes: Any, extra: np.ndarray, mask: bool) -> Any:
 
     params = _box_params_torch(boxes, extra)
     n, m = points.shape[0], boxes.shape[0]
+    # both kernels write every output element
     if mask:
-        out = torch.zeros((n, m), dtype=torch.uint8, device=points.device)
+        out = torch.empty((n, m), dtype=torch.uint8, device=points.device)
     else:
-        out = torch.full((n,), -1, dtype=torch.int64, device=points.device)
+        out = torch.empty((n,), dtype=torch.int64, device=points.device)
     if n == 0 or m == 0:
+        if not mask:
+            out.fill_(-1)
         return out.view(torch.bool) if mask else out
     pts = points.detach()
     if pts.stride(-1) != 1:
         pts = pts.contiguous()
-    with torch.cuda.device(points.device):
+    device = points.device.index if points.device.index is not None else torch.cuda.current_device()
+    with torch.cuda.device(device), cuda.gpus[device]:
         stream = cuda.external_stream(torch.cuda.current_stream().cuda_stream)
         launch_points_in_boxes_cuda(cuda.as_cuda_array(pts), cuda.as_cuda_array(params),
                                     cuda.as_cuda_array(out), mask=mask, stream=stream)
