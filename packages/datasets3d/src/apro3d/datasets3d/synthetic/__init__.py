@@ -31,6 +31,7 @@ _EXPORTS = {
     "synthetic_calibration": "labelling",
     "SyntheticFrame": "dataset",
     "generate_frame": "dataset",
+    "render_scene": "dataset",
     "generate_dataset": "dataset",
 }
 

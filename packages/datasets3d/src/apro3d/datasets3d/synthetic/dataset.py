@@ -28,7 +28,7 @@ from apro3d.datasets3d.synthetic.labelling import SyntheticLabels, label_objects
 from apro3d.datasets3d.synthetic.lidar import LidarConfig, scan
 from apro3d.datasets3d.synthetic.scene import Scene, SceneConfig, sample_scene
 
-__all__ = ["SyntheticFrame", "generate_frame", "generate_dataset", "IMAGE_SHAPE"]
+__all__ = ["SyntheticFrame", "generate_frame", "render_scene", "generate_dataset", "IMAGE_SHAPE"]
 
 IMAGE_SHAPE = (375, 1242)  # (height, width) of the synthetic camera 2
 
@@ -56,14 +56,28 @@ def generate_frame(seed: int, index: int, scene_config: SceneConfig | None = Non
     """Scene ``index`` of ``seed``, swept from the default sensor pose and labelled."""
     rng = _frame_rng(seed, index)
     scene = sample_scene(rng, scene_config)
+    return render_scene(scene, rng, lidar_config, image_shape=image_shape)
+
+
+def render_scene(scene: Scene, rng: np.random.Generator, lidar_config: LidarConfig | None = None,
+                 sensor_pose: np.ndarray | None = None,
+                 image_shape: tuple[int, int] = IMAGE_SHAPE) -> SyntheticFrame:
+    """Sweep ``scene`` from ``sensor_pose`` (default: ``scene.default_sensor_pose()``; only a yaw
+    rotation is supported for the labels) and label what the synthetic camera sees."""
     lidar = lidar_config or LidarConfig.hdl64e()
-    pose = scene.default_sensor_pose()
+    pose = scene.default_sensor_pose() if sensor_pose is None else np.asarray(sensor_pose, dtype=np.float64)
+    if pose.shape != (4, 4):
+        raise ValueError(f"sensor_pose: expected a (4, 4) matrix, got {pose.shape}")
+    if not np.allclose(pose[2, :3], [0.0, 0.0, 1.0], atol=1e-9):
+        raise ValueError("sensor_pose: expected a level sensor (rotation about z only), got a tilted pose")
     points, hit_id, cast = scan(scene.triangles(), pose, lidar, rng,
                                 np.array([o.reflectivity for o in scene.objects]), scene.ground_reflectivity)
     inv = np.linalg.inv(pose)
     boxes = np.array([o.box for o in scene.objects], dtype=np.float64).reshape(-1, 7)
     boxes_lidar = boxes.copy()
-    boxes_lidar[:, :3] = boxes[:, :3] @ inv[:3, :3].T + inv[:3, 3]  # the default pose has no rotation
+    boxes_lidar[:, :3] = boxes[:, :3] @ inv[:3, :3].T + inv[:3, 3]
+    yaw = np.arctan2(pose[1, 0], pose[0, 0])
+    boxes_lidar[:, 6] = (boxes[:, 6] - yaw + np.pi) % (2 * np.pi) - np.pi
     vertices = [np.asarray(m.vertices) @ inv[:3, :3].T + inv[:3, 3] for m in scene.meshes()]
     num_points = np.bincount(hit_id[hit_id >= 0], minlength=len(scene.objects))
     calib = synthetic_calibration(image_shape=image_shape)

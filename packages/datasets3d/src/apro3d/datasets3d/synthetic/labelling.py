@@ -63,13 +63,13 @@ def _wrap(a):
 def lidar_boxes_to_kitti(boxes: np.ndarray, calib: Calibration):
     """(M, 7) LiDAR boxes → (dimensions (M, 3) h w l, location (M, 3) rect bottom centre,
     rotation_y (M,), alpha (M,)) in KITTI's label convention (``ry = -heading - pi/2``)."""
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    bottom = boxes[:, :3].copy()
-    bottom[:, 2] -= boxes[:, 5] / 2
-    loc = calib.lidar_to_rect(bottom)
-    ry = _wrap(-boxes[:, 6] - np.pi / 2)
+    from apro3d.box_ops import lidar_to_camera
+
+    cam = lidar_to_camera(np.asarray(boxes, dtype=np.float64).reshape(-1, 7), calib)  # x y z l h w ry
+    loc = cam[:, :3]
+    ry = _wrap(cam[:, 6])
     alpha = _wrap(ry - np.arctan2(loc[:, 0], loc[:, 2]))
-    dims = boxes[:, [5, 4, 3]]
+    dims = cam[:, [4, 5, 3]]
     return dims, loc, ry, alpha
 
 
