@@ -36,7 +36,8 @@ def describe(x: Any) -> str:
 
 
 def _shape_str(shape: Sequence[int | None | str]) -> str:
-    return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+    inner = ", ".join("*" if s is None else str(s) for s in shape)
+    return f"({inner},)" if len(shape) == 1 else f"({inner})"
 
 
 def check_array(
