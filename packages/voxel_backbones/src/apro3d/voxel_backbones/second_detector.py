@@ -1,0 +1,43 @@
+"""SECOND alone as a single-stage detector: the RPN's dense predictions, score-thresholded and NMS-ed."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from torch import Tensor, nn
+
+from apro3d.box_ops.structures import Detections, GroundTruth
+
+from .post_processing import DetectionPostProcessor
+from .second import SECONDRPN, SECONDConfig
+
+__all__ = ["SECONDOutput", "SECONDDetector"]
+
+
+@dataclass(frozen=True)
+class SECONDOutput:
+    """``detections``: one ``Detections`` per frame (computed in eval mode; ``None`` while training);
+    ``losses``: ``rpn_cls``, ``rpn_loc``, ``rpn_dir`` when ground truth was given."""
+
+    detections: list[Detections] | None
+    losses: dict[str, Tensor] = field(default_factory=dict)
+
+
+class SECONDDetector(nn.Module):
+    """``forward(points, batch_size, gt=None) -> SECONDOutput``. Its weights live under ``rpn.``."""
+
+    def __init__(self, config: SECONDConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.rpn = SECONDRPN(config)
+        self.post_processor = DetectionPostProcessor(config.post_processing)
+
+    def forward(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> SECONDOutput:
+        out = self.rpn.run(points, batch_size)
+        losses = self.rpn.losses(out, gt, batch_size) if gt is not None else {}
+        detections = None if self.training else self.post_processor(out.boxes, out.predictions.cls_logits)
+        return SECONDOutput(detections=detections, losses=losses)
+
+    def load_openpcdet(self, state_dict, *, skip_prefixes: tuple[str, ...] = ()) -> None:
+        """Load an OpenPCDet SECOND checkpoint's ``model_state`` (strict; see ``convert``)."""
+        self.rpn.load_openpcdet(state_dict, skip_prefixes=skip_prefixes)
