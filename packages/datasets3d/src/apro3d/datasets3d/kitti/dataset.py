@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from apro3d.datasets3d.cropping import crop_to_range
 from apro3d.datasets3d.frame import Frame
 from apro3d.datasets3d.kitti.calibration import Calibration
 from apro3d.datasets3d.kitti.labels import KittiLabels, read_label_file
@@ -215,12 +216,10 @@ class KittiDataset:
         points = frame.points
         if self.fov_only:
             points = points[frame.calib.fov_mask(points, frame.image_shape)]
+        frame = frame.with_points(np.ascontiguousarray(points))
         if self.point_cloud_range is not None:
-            lo, hi = self.point_cloud_range[:3], self.point_cloud_range[3:]
-            points = points[np.all((points[:, :3] >= lo) & (points[:, :3] < hi), axis=1)]
-            c = frame.boxes[:, :2]
-            frame = frame.select_boxes(np.all((c >= lo[:2]) & (c < hi[:2]), axis=1))
-        return frame.with_points(np.ascontiguousarray(points))
+            frame = crop_to_range(frame, self.point_cloud_range)
+        return frame
 
     def image_shape(self, frame_id: str) -> tuple[int, int]:
         """(height, width) of the frame's camera-2 image (PNG header, mapping, or the default)."""
