@@ -12,7 +12,10 @@ Frames:
 
 Conversion (OpenPCDet's ``boxes3d_kitti_camera_to_lidar`` and inverse): the bottom centre goes
 through the point transform, then z rises by h/2; ``dx, dy, dz = l, w, h``; ``heading = -ry - π/2``
-(not wrapped, so the round trip is exact). The point transforms are
+(not wrapped, so the round trip is exact). Like OpenPCDet, this treats LiDAR z as the camera's
+−y when lifting by h/2 and when mapping ry to a heading, ignoring the few-mrad rotation between
+the two sensors' axes: box corners move by 1-3 cm against the KITTI devkit's camera-frame corners,
+which is what the published per-box point counts were computed with. The point transforms are
 
     p_rect  = R0_rect @ (Tr_velo_to_cam[:, :3] @ p_lidar + Tr_velo_to_cam[:, 3])
     p_lidar = inverse of the above
