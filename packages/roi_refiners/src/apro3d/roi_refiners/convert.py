@@ -66,6 +66,8 @@ def _convert_module(prefix: str, rest: str, value: Tensor, out: dict[str, Tensor
 def _convert_fc(official: str, ours: str, items: dict[str, Tensor], out: dict[str, Tensor],
                 has_out: bool) -> None:
     """Map an official nn.Sequential of Conv/BN(/ReLU/Dropout) by the order of its layers."""
+    if not items:
+        raise ValueError(f"state_dict: expected {official}.* keys, got none")
     by_index: dict[int, dict[str, Tensor]] = {}
     for k, v in items.items():
         m = re.fullmatch(rf"{re.escape(official)}\.(\d+)\.(\w+)", k)
