@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -216,3 +219,15 @@ def test_cuda_tensors_equal_cpu(dtype):
     assert (mask.cpu().numpy() != ref).sum() <= 2
     agree = (idx.cpu() == points_in_boxes(p, b, extra=0.2)).float().mean().item()
     assert agree > 0.9995
+
+
+def test_cpu_use_imports_neither_numba_cuda_nor_torch():
+    code = ("import sys, numpy as np\n"
+            "from apro3d.box_ops import points_in_boxes, points_in_boxes_mask\n"
+            "b = np.array([[0, 0, 0, 2, 2, 2, 0.3]])\n"
+            "assert points_in_boxes(np.zeros((2, 3)), b).tolist() == [0, 0]\n"
+            "assert points_in_boxes_mask(np.zeros((1, 3)), b).tolist() == [[True]]\n"
+            "bad = [m for m in sys.modules if m.startswith('numba.cuda') or m == 'torch']\n"
+            "assert not bad, bad\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr

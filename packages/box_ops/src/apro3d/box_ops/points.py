@@ -269,8 +269,10 @@ def _run_cuda(points: Any, boxes: Any, extra: np.ndarray, mask: bool) -> Any:
     device = points.device.index if points.device.index is not None else torch.cuda.current_device()
     with torch.cuda.device(device), cuda.gpus[device]:
         stream = cuda.external_stream(torch.cuda.current_stream().cuda_stream)
-        launch_points_in_boxes_cuda(cuda.as_cuda_array(pts), cuda.as_cuda_array(params),
-                                    cuda.as_cuda_array(out), mask=mask, stream=stream)
+        # sync=False: the kernel runs on the stream that produced the tensors, so it is ordered
+        # after them without numba synchronising that stream first
+        arrays = [cuda.as_cuda_array(t, sync=False) for t in (pts, params, out)]
+        launch_points_in_boxes_cuda(*arrays, mask=mask, stream=stream)
     return out.view(torch.bool) if mask else out
 
 
