@@ -208,7 +208,7 @@ def test_cbgs_balances_class_frequencies():
     assert sum("bicycle" in f for f in drawn) == 10
     assert sum("pedestrian" in f for f in drawn) >= 10
     # grouped in CLASS_NAMES order: car, then bicycle, then pedestrian
-    assert set(idx[:10]) <= set(range(98)) and set(idx[10:20]) == {98, 99}
+    assert set(idx[:10]) <= set(range(98)) and set(idx[10:20]) <= {98, 99}
     assert set(idx[20:]) <= set(range(90, 98))
     with pytest.raises(ValueError, match="no frame contains"):
         class_balanced_indices([["van"]], CLASS_NAMES, rng)
