@@ -237,13 +237,16 @@ class RoiFeatureEncoder(nn.Module):
         b = props.batch_size
         if gt is not None and gt.boxes.shape[0] != b:
             raise ValueError(f"gt: expected {b} frames like the proposals, got {gt.boxes.shape[0]}")
-        rois = props.boxes[..., :7].detach()
-        labels = props.labels
         valid = props.valid
+        # padded slots carry no meaning: replace them by a harmless unit box so that no kernel,
+        # coder or check ever sees their values
+        unit = props.boxes.new_tensor([0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0])
+        rois = torch.where(valid.unsqueeze(-1), props.boxes[..., :7].detach(), unit)
+        labels = torch.where(valid, props.labels, 0)
         if valid.any() and (int(labels[valid].min()) < 0 or int(labels[valid].max()) >= cfg.num_classes):
             raise ValueError(f"proposals.labels: expected 0-based labels in [0, {cfg.num_classes}) for "
                              f"valid proposals, got range [{int(labels[valid].min())}, {int(labels[valid].max())}]")
-        scores_in = props.scores.detach()
+        scores_in = torch.where(valid, props.scores.detach(), 0.0)
         targets = None
         if gt is not None:
             if self.training:
@@ -251,9 +254,9 @@ class RoiFeatureEncoder(nn.Module):
             else:
                 targets = self.sampler.assign(rois, labels, valid, scores_in, gt)
             rois, labels, valid = targets.rois, targets.labels, targets.valid
+            rois = torch.where(valid.unsqueeze(-1), rois, unit)
         cls, reg = self._refine(rpn_output.features, rois, labels, valid)
-        boxes = decode_residuals(reg, rois)
-        boxes = torch.where(valid.unsqueeze(-1), boxes, torch.zeros_like(boxes))
+        boxes = torch.where(valid.unsqueeze(-1), decode_residuals(reg, rois), 0.0)
         scores = torch.sigmoid(cls) * valid.to(cls.dtype)
         losses: dict[str, Tensor] = {}
         if targets is not None:
