@@ -23,6 +23,9 @@ def _objects(rng):
         t[:3, 3] = (8 * np.cos(angle), 8 * np.sin(angle), -1.7)
         m.apply_transform(t)
         meshes.append(m)
+    backdrop = build_mesh("wall", (0.5, 12.0, 6.0), rng)  # behind the car: seen only around it
+    backdrop.apply_translation([14.0, 0.0, -1.7])
+    meshes.append(backdrop)
     return meshes
 
 
