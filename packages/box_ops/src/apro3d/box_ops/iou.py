@@ -33,10 +33,16 @@ from ._arrays import (
 _SERIAL_PAIRS = 40_000
 
 
-def _cpu_view(x: Any) -> np.ndarray:
+def _cpu_view(x: Any, dtype: np.dtype) -> np.ndarray:
+    """C-contiguous numpy view in ``dtype`` (a float32 -> float64 widening is exact), so the kernels
+    compile for two signatures only."""
     if is_torch(x):
         x = x.detach().numpy()
-    return np.ascontiguousarray(x)
+    return np.ascontiguousarray(x, dtype=dtype)
+
+
+def _cuda_input(x: Any, dtype: np.dtype) -> Any:
+    return x.detach().to(_torch_dtype(dtype)).contiguous()
 
 
 def _wrap(out: np.ndarray, ref: Any) -> Any:
@@ -72,13 +78,14 @@ def _pairwise(a: Any, b: Any, use_z: bool) -> Any:
         from . import _iou_cuda
 
         out = torch.zeros((n, m), dtype=_torch_dtype(dtype), device=a.device)
-        _iou_cuda.launch_torch(_iou_cuda.iou_matrix, a, b, out, use_z)
+        a_in, b_in = _cuda_input(a, dtype), _cuda_input(b, dtype)
+        _iou_cuda.launch_torch(_iou_cuda.iou_matrix, a_in, b_in, out, use_z)
         return out
     from . import _iou_cpu
 
     out = np.zeros((n, m), dtype=dtype)
     kernel = _iou_cpu.iou_matrix_serial if n * m <= _SERIAL_PAIRS else _iou_cpu.iou_matrix
-    kernel(_cpu_view(a), _cpu_view(b), out, use_z)
+    kernel(_cpu_view(a, dtype), _cpu_view(b, dtype), out, use_z)
     return _wrap(out, a)
 
 
@@ -92,12 +99,13 @@ def _aligned(a: Any, b: Any, use_z: bool) -> Any:
         from . import _iou_cuda
 
         out = torch.zeros((n,), dtype=_torch_dtype(dtype), device=a.device)
-        _iou_cuda.launch_torch(_iou_cuda.iou_aligned, a, b, out, use_z)
+        a_in, b_in = _cuda_input(a, dtype), _cuda_input(b, dtype)
+        _iou_cuda.launch_torch(_iou_cuda.iou_aligned, a_in, b_in, out, use_z)
         return out
     from . import _iou_cpu
 
     out = np.zeros((n,), dtype=dtype)
-    _iou_cpu.iou_aligned(_cpu_view(a), _cpu_view(b), out, use_z)
+    _iou_cpu.iou_aligned(_cpu_view(a, dtype), _cpu_view(b, dtype), out, use_z)
     return _wrap(out, a)
 
 
@@ -159,11 +167,11 @@ def iou_2d(a: Any, b: Any) -> Any:
         from . import _iou_cuda
 
         out = torch.zeros((n, m), dtype=_torch_dtype(dtype), device=a.device)
-        _iou_cuda.launch_torch(_iou_cuda.iou_2d, a, b, out)
+        _iou_cuda.launch_torch(_iou_cuda.iou_2d, _cuda_input(a, dtype), _cuda_input(b, dtype), out)
         return out
     from . import _iou_cpu
 
     out = np.zeros((n, m), dtype=dtype)
     if n and m:
-        _iou_cpu.iou_2d_matrix(_cpu_view(a), _cpu_view(b), out)
+        _iou_cpu.iou_2d_matrix(_cpu_view(a, dtype), _cpu_view(b, dtype), out)
     return _wrap(out, a)
