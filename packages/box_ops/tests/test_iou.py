@@ -171,9 +171,11 @@ def test_iou_bev_matches_shapely_property(pair, dtype):
 def _degenerate_pairs():
     cases = {
         "identical": ([5, -3, 0, 4, 2, 1.5, 0.3], [5, -3, 0, 4, 2, 1.5, 0.3]),
-        "identical_far_tiny": ([69.3, 39.1, 0, 0.01, 0.01, 0.01, 1.1], [69.3, 39.1, 0, 0.01, 0.01, 0.01, 1.1]),
+        "identical_far_tiny": ([69.3, 39.1, 0, 0.01, 0.01, 0.01, 1.1],
+                               [69.3, 39.1, 0, 0.01, 0.01, 0.01, 1.1]),
         "shared_edge_touching": ([0, 0, 0, 2, 2, 1, 0], [2, 0, 0, 2, 2, 1, 0]),
-        "shared_edge_rotated": ([0, 0, 0, 2, 1, 1, 0.7], [2 * math.cos(0.7), 2 * math.sin(0.7), 0, 2, 1, 1, 0.7]),
+        "shared_edge_rotated": ([0, 0, 0, 2, 1, 1, 0.7],
+                                [2 * math.cos(0.7), 2 * math.sin(0.7), 0, 2, 1, 1, 0.7]),
         "collinear_edges_sliding": ([0, 0, 0, 3, 1, 1, 0], [1, 0, 0, 3, 1, 1, 0]),
         "collinear_one_side": ([0, 0, 0, 4, 2, 1, 0], [0.5, 0.5, 0, 2, 1, 1, 0]),
         "nested": ([1, 1, 0, 10, 6, 2, 0.4], [1.5, 0.8, 0, 2, 1, 1, -1.0]),
@@ -482,4 +484,6 @@ def test_cuda_tensors_match_cpu(dtype):
         assert out.is_cuda
         np.testing.assert_allclose(out.cpu().numpy(), fn(a[:200], b).numpy(), rtol=0, atol=tol)
     img = torch.tensor([[0, 0, 10, 10], [5, 5, 20, 30]], dtype=dtype)
-    np.testing.assert_allclose(iou_2d(img.cuda(), img.cuda()).cpu().numpy(), iou_2d(img, img).numpy(), atol=tol)
+    out2d = iou_2d(img.cuda(), img.cuda())
+    assert out2d.is_cuda
+    np.testing.assert_allclose(out2d.cpu().numpy(), iou_2d(img, img).numpy(), rtol=0, atol=tol)
