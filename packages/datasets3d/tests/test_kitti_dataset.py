@@ -1,0 +1,200 @@
+"""KittiDataset on the 17 real KITTI frames: counts, boxes with points, the official FOV crop, errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+
+from apro3d.box_ops import points_in_boxes_mask
+from apro3d.datasets3d.kitti import Calibration, KittiDataset
+from apro3d.datasets3d.kitti.dataset import kitti_difficulty, read_png_shape, read_velodyne
+
+ALL = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc")
+
+# From the data README ("Facts summary"): points of the full scan inside each labelled 3D box.
+POINTS_IN_BOXES = {
+    "000000": [377], "000001": [71, 9, 18], "000002": [1349, 67], "000003": [674], "000004": [78, 26],
+    "000005": [70], "000006": [9, 64, 321, 26], "000007": [182, 20, 5, 25],
+    "000008": [6035, 1900, 1041, 659, 55, 162], "000009": [215, 4, 1],
+    "000010": [1619, 1013, 23, 340, 48, 242, 50, 33, 20],
+    "000021": [1500, 833, 227, 972, 176, 112, 49, 26],
+    "000076": [621, 281, 143, 378, 153, 121, 72, 86, 57],
+    "000142": [332, 894, 3236, 837, 297, 38, 30, 22, 43, 18, 135, 1186, 442, 329],
+    "000217": [2585, 614, 45, 126, 18, 697, 599, 10],
+    "004139": [66, 27, 109, 10, 3, 85, 127, 64, 85, 26, 20, 86, 64, 370, 297, 40, 44, 79, 23, 11, 14, 8],
+    "004747": [80, 93, 76, 7, 70, 19, 26, 75, 126, 46, 45, 306, 199, 303, 523, 152, 486, 365, 257, 398],
+}
+FOV_POINTS = {"000010": 16464, "000021": 19824, "000076": 20061, "000142": 16565, "000217": 19137,
+              "004139": 20069, "004747": 20139}
+
+
+@pytest.fixture(scope="module")
+def sample(kitti_samples):
+    return KittiDataset(kitti_samples, split="sample", classes=ALL)
+
+
+def test_split_and_counts(sample, kitti_samples):
+    assert len(sample) == 17
+    assert sample.frame_ids == sorted(POINTS_IN_BOXES)
+    assert len(KittiDataset(kitti_samples, split="reduced_only.txt")) == 2
+    test = KittiDataset(kitti_samples, split="test")
+    assert test.folder.name == "testing" and len(test) == 1
+
+
+def test_every_labelled_box_holds_exactly_the_published_points(sample):
+    for frame_id, counts in POINTS_IN_BOXES.items():
+        f = sample.read_frame(frame_id)
+        assert f.points.dtype == np.float32 and f.points.shape[1] == 4
+        assert f.boxes.shape == (len(counts), 7)
+        inside = np.asarray(points_in_boxes_mask(f.points, f.boxes)).sum(axis=0)
+        assert inside.tolist() == counts, frame_id
+
+
+def test_fov_crop_keeps_exactly_the_official_reduced_points(sample, kitti_samples):
+    for i, frame_id in enumerate(sample.frame_ids):
+        cropped = sample[i].points
+        reduced = kitti_samples / "training/velodyne_reduced" / f"{frame_id}.bin"
+        if reduced.exists():
+            np.testing.assert_array_equal(cropped, read_velodyne(reduced))
+        else:
+            assert len(cropped) == FOV_POINTS[frame_id]
+
+
+def test_frame_contents_of_000010(sample, kitti_samples):
+    f = sample.read_frame("000010")
+    assert list(f.names) == ["Car", "Car", "Pedestrian", "Car", "Car", "Car", "Car", "Car", "Car"]
+    assert f.meta["dontcare_bbox"].shape == (4, 4)
+    assert f.image_shape == (375, 1242)
+    assert isinstance(f.calib, Calibration)
+    # first line: "Car 0.80 0 -2.09 1013.39 182.46 1241.00 374.00 1.57 1.65 3.35 4.43 1.65 5.20 -1.42"
+    np.testing.assert_allclose(f.annotations["bbox"][0], [1013.39, 182.46, 1241.00, 374.00], rtol=1e-6)
+    assert f.annotations["truncated"][0] == pytest.approx(0.8) and f.annotations["occluded"][0] == 0
+    np.testing.assert_allclose(f.boxes[0, 3:6], [3.35, 1.65, 1.57], rtol=1e-6)  # dx=l, dy=w, dz=h
+    assert f.boxes[0, 6] == pytest.approx(1.42 - np.pi / 2, abs=1e-6)
+    # camera (x right, z forward) 4.43 m right, 5.20 m ahead → LiDAR x ≈ 5.5 ahead, y ≈ -4.4 (right)
+    assert 5.0 < f.boxes[0, 0] < 6.0 and -4.8 < f.boxes[0, 1] < -4.0
+    # difficulty by hand: truncation 0.80 is beyond hard; line 2 (h 108.97 px, occ 0, trunc 0) easy;
+    # the pedestrian (h 61.6 px, occ 2) hard
+    assert f.difficulty.tolist()[:3] == [-1, 0, 2]
+
+
+@pytest.mark.parametrize("h, occ, trunc, level", [
+    (40.0, 0, 0.15, 0), (39.99, 0, 0.0, 1), (25.0, 1, 0.3, 1), (25.0, 2, 0.3, 2), (24.99, 0, 0.0, -1),
+    (100.0, 0, 0.31, 2), (100.0, 2, 0.5, 2), (100.0, 3, 0.0, -1), (100.0, 0, 0.51, -1),
+])
+def test_difficulty_thresholds(h, occ, trunc, level):
+    bbox = np.array([[0.0, 10.0, 5.0, 10.0 + h]])
+    assert kitti_difficulty(bbox, np.array([occ]), np.array([trunc])).tolist() == [level]
+
+
+def test_training_view_filters_classes_and_labels(kitti_samples):
+    ds = KittiDataset(kitti_samples, split="sample", classes=("Car", "Cyclist"))
+    f = ds[ds.frame_ids.index("000001")]  # Truck, Car, Cyclist
+    assert list(f.names) == ["Car", "Cyclist"]
+    assert f.annotations["label"].tolist() == [0, 1]
+    assert ds[-1].frame_id == ds.frame_ids[-1]
+    with pytest.raises(IndexError, match="index"):
+        ds[len(ds)]
+
+
+def test_point_cloud_range_crop(kitti_samples):
+    pcr = (0.0, -10.0, -3.0, 30.0, 10.0, 1.0)
+    ds = KittiDataset(kitti_samples, split="sample", point_cloud_range=pcr, fov_only=False)
+    full = KittiDataset(kitti_samples, split="sample", fov_only=False)
+    f, g = ds[10], full[10]
+    p = g.points
+    keep = ((p[:, 0] >= 0) & (p[:, 0] < 30) & (p[:, 1] >= -10) & (p[:, 1] < 10)
+            & (p[:, 2] >= -3) & (p[:, 2] < 1))
+    np.testing.assert_array_equal(f.points, p[keep])
+    c = g.boxes[:, :2]
+    assert f.num_boxes == int(np.sum((c[:, 0] >= 0) & (c[:, 0] < 30) & (np.abs(c[:, 1]) < 10)))
+    with pytest.raises(ValueError, match="point_cloud_range"):
+        KittiDataset(kitti_samples, split="sample", point_cloud_range=(0, 0, 0, -1, 1, 1))
+
+
+def test_reduced_only_frames_via_velodyne_reduced(kitti_samples):
+    ds = KittiDataset(kitti_samples, split="reduced_only", velodyne="velodyne_reduced", classes=ALL)
+    f = ds.read_frame("000134")
+    counts = np.asarray(points_in_boxes_mask(f.points, f.boxes)).sum(axis=0)
+    assert counts.tolist() == [570, 160, 81, 92, 36, 31, 40, 48, 46, 155, 54, 91, 64, 11, 3]
+    with pytest.raises(FileNotFoundError, match="velodyne/000134.bin"):
+        KittiDataset(kitti_samples, split="reduced_only").read_frame("000134")
+
+
+def _copy_frame(kitti_samples, tmp_path, frame_id="000003"):
+    root = tmp_path / "kitti"
+    for sub in ("velodyne", "label_2", "calib"):
+        (root / "training" / sub).mkdir(parents=True)
+        ext = ".bin" if sub == "velodyne" else ".txt"
+        shutil.copy(kitti_samples / "training" / sub / f"{frame_id}{ext}", root / "training" / sub)
+    (root / "ImageSets").mkdir()
+    (root / "ImageSets" / "train.txt").write_text(frame_id + "\n")
+    return root
+
+
+def test_image_shape_sources(kitti_samples, tmp_path):
+    from PIL import Image
+
+    root = _copy_frame(kitti_samples, tmp_path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        f = KittiDataset(root).read_frame("000003")
+    assert f.image_shape == (375, 1242) and any("default image shape" in str(w.message) for w in caught)
+    ds = KittiDataset(root, image_shapes={"000003": (370, 1224)})
+    assert ds.read_frame("000003").image_shape == (370, 1224)
+    (root / "shapes.json").write_text(json.dumps({"training/000003": {"width_height": [1238, 374]}}))
+    from_json = KittiDataset(root, image_shapes=root / "shapes.json")
+    assert from_json.read_frame("000003").image_shape == (374, 1238)
+    (root / "training/image_2").mkdir()
+    Image.new("RGB", (1240, 376)).save(root / "training/image_2/000003.png")
+    assert read_png_shape(root / "training/image_2/000003.png") == (376, 1240)
+    assert KittiDataset(root).read_frame("000003").image_shape == (376, 1240)
+    (root / "bad.png").write_bytes(b"not a png at all, certainly")
+    with pytest.raises(ValueError, match="bad.png"):
+        read_png_shape(root / "bad.png")
+
+
+def test_corrupt_files_name_file_and_line(kitti_samples, tmp_path):
+    root = _copy_frame(kitti_samples, tmp_path)
+    ds = KittiDataset(root)
+    bin_path = root / "training/velodyne/000003.bin"
+    bin_path.write_bytes(bin_path.read_bytes()[:-6])
+    with pytest.raises(ValueError, match=r"000003\.bin.*multiple of 16 bytes"):
+        ds.read_frame("000003")
+    shutil.copy(kitti_samples / "training/velodyne/000003.bin", bin_path)
+
+    label = root / "training/label_2/000003.txt"
+    lines = label.read_text().splitlines()
+    label.write_text("\n".join([lines[0], lines[1] + " 7 8"] + lines[2:]) + "\n")
+    with pytest.raises(ValueError, match=r"000003\.txt, line 2: expected 15 or 16 fields"):
+        ds.read_frame("000003")
+    label.write_text(lines[0].replace("1.57", "-1.57", 1) + "\n")  # a negative height
+    with pytest.raises(ValueError, match=r"000003\.txt, line 1: Car: expected positive dimensions"):
+        ds.read_frame("000003")
+    shutil.copy(kitti_samples / "training/label_2/000003.txt", label)
+
+    calib = root / "training/calib/000003.txt"
+    calib.write_text("\n".join(x for x in calib.read_text().splitlines() if not x.startswith("Tr_velo")))
+    with pytest.raises(ValueError, match=r"000003\.txt: missing Tr_velo_to_cam"):
+        ds.read_frame("000003")
+
+
+def test_argument_errors(kitti_samples, tmp_path):
+    with pytest.raises(ValueError, match="root"):
+        KittiDataset(tmp_path / "nowhere")
+    with pytest.raises(ValueError, match=r"split: .*available: reduced_only, sample, test, velodyne_only"):
+        KittiDataset(kitti_samples, split="train")
+    with pytest.raises(ValueError, match="classes"):
+        KittiDataset(kitti_samples, split="sample", classes=("Car", "DontCare"))
+    with pytest.raises(ValueError, match="velodyne"):
+        KittiDataset(kitti_samples, split="sample", velodyne="lidar")
+    with pytest.raises(ValueError, match="image_shapes"):
+        KittiDataset(kitti_samples, split="sample", image_shapes=tmp_path / "missing.json")
+    (tmp_path / "ImageSets").mkdir()
+    (tmp_path / "ImageSets" / "train.txt").write_text("000001\nfoo bar\n")
+    with pytest.raises(ValueError, match=r"train\.txt, line 2"):
+        KittiDataset(tmp_path)
