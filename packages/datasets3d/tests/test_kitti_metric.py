@@ -657,3 +657,43 @@ def test_evaluate_file_errors(tmp_path):
         evaluate(gt_dir, tmp_path / "nowhere")
     with pytest.raises(ValueError, match="gt_label_dir"):
         evaluate(tmp_path / "nowhere", dt_dir)
+
+
+# ------------------------------------------------------------------------------------------------
+# command line
+
+
+def test_cli_prints_table_and_writes_json(tmp_path):
+    import subprocess
+    import sys
+
+    gts, dts = perfect(10, frames=2)
+    gt_dir, dt_dir, ids = write_frames(tmp_path, [labels(g) for g in gts], [labels(d) for d in dts])
+    (tmp_path / "ids.txt").write_text("\n".join(ids) + "\n")
+    out_json = tmp_path / "out" / "kitti.json"
+    proc = subprocess.run([sys.executable, "-m", "apro3d.datasets3d.kitti.eval", str(gt_dir), str(dt_dir),
+                           "--ids", str(tmp_path / "ids.txt"), "--json", str(out_json)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    # OpenPCDet's layout: per class and overlap set, the R11 block then the R40 block
+    i = lines.index("Car AP_R40@0.70, 0.70, 0.70:")
+    assert lines[i + 1:i + 5] == ["bbox AP:22.5000, 22.5000, 22.5000", "bev  AP:22.5000, 22.5000, 22.5000",
+                                  "3d   AP:22.5000, 22.5000, 22.5000", "aos  AP:22.50, 22.50, 22.50"]
+    j = lines.index("Car AP@0.70, 0.70, 0.70:")
+    assert lines[j + 3] == "3d   AP:27.2727, 27.2727, 27.2727"
+    assert "Car AP_R40@0.70, 0.50, 0.50:" in lines and "Pedestrian AP@0.50, 0.25, 0.25:" in lines
+    data = json.loads(out_json.read_text())
+    assert_same(data, evaluate(gt_dir, dt_dir, loose=True), tol=0)
+    assert data["Car"]["loose"]["3d"]["R40"]["hard"] == pytest.approx(22.5)
+    assert not [p for p in out_json.parent.iterdir() if p.name != "kitti.json"]  # no temp file left
+
+
+def test_cli_reports_errors(tmp_path):
+    from apro3d.datasets3d.kitti.eval import main
+
+    assert main([str(tmp_path / "none"), str(tmp_path)]) == 2
+    gts, dts = perfect(3, frames=1)
+    gt_dir, dt_dir, _ = write_frames(tmp_path, [labels(g) for g in gts], [labels(d) for d in dts])
+    assert main([str(gt_dir), str(dt_dir), "--classes", "Car,Bus"]) == 2
+    assert main([str(gt_dir), str(dt_dir), "--classes", "Car"]) == 0
