@@ -206,6 +206,9 @@ def _mask_cpu(points, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, ce
             px = np.float64(points[i, 0])
             py = np.float64(points[i, 1])
             pz = np.float64(points[i, 2])
+            # each row is cleared here rather than by np.zeros: one pass over the (P, M) output,
+            # first touched by the thread that fills it
+            out[i, :] = False
             cell = _cell_of(px, py, grid_lo, grid_hi, inv_cell, nx, ny)
             if cell < 0:
                 continue
@@ -220,12 +223,10 @@ def _run_cpu(points_np: np.ndarray, params: np.ndarray, mask: bool) -> np.ndarra
     if not points_np.flags.c_contiguous:
         # one compiled layout per dtype; strided views (e.g. a column slice) are rare here
         points_np = np.ascontiguousarray(points_np)
-    if mask:
-        out = np.zeros((n, m), dtype=np.bool_)
-    else:
-        out = np.full(n, -1, dtype=np.int64)
     if n == 0 or m == 0:
-        return out
+        return np.zeros((n, m), dtype=np.bool_) if mask else np.full(n, -1, dtype=np.int64)
+    # both kernels write every output element
+    out = np.empty((n, m), dtype=np.bool_) if mask else np.empty(n, dtype=np.int64)
     grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes = _build_grid(params)
     kernel = _mask_cpu if mask else _first_box_cpu
     kernel(points_np, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes, out)
