@@ -18,6 +18,8 @@ so that four concerns live in one place:
   object* for CUDA tensors and, for CPU tensors, a copy of the same code whose global name
   ``get_current_stream`` resolves to a function returning stream 0 (the CPU kernels ignore it).
   Module globals are read live through the copy, so nothing else changes.
+* **Bias on the CPU.** spconv's inference kernels fuse the bias and exist only on CUDA; our conv
+  classes add it after the convolution for CPU tensors (see ``_conv_classes``).
 * **Weight layout.** spconv 2.x stores sparse-conv weights as ``(out, k0, k1, k2, in)``; spconv 1.x
   (which trained the released OpenPCDet / APRO3D-Net checkpoints) as ``(k0, k1, k2, in, out)``.
   ``spconv1_to_spconv2`` / ``spconv2_to_spconv1`` convert between them.
@@ -134,9 +136,10 @@ def install_cpu_backward_shim() -> None:
     cpu_copy.__kwdefaults__ = original.__kwdefaults__
 
     def indice_conv_backward(features, *args, **kwargs):
+        # the attributes are read per call so that tests can observe which path runs
         if features.is_cuda:
-            return original(features, *args, **kwargs)
-        return cpu_copy(features, *args, **kwargs)
+            return indice_conv_backward.original(features, *args, **kwargs)
+        return indice_conv_backward.cpu_variant(features, *args, **kwargs)
 
     indice_conv_backward._apro3d_cpu_shim = True  # type: ignore[attr-defined]
     indice_conv_backward.original = original  # type: ignore[attr-defined]
@@ -208,18 +211,41 @@ def sparse_tensor(features: torch.Tensor, indices: torch.Tensor, spatial_shape, 
     return sp.SparseConvTensor(features, indices.int(), [int(s) for s in spatial_shape], int(batch_size))
 
 
+_CONV_CLASSES: dict[str, type] = {}
+
+
+def _conv_classes() -> dict[str, type]:
+    """spconv's 3D convs with one change: on CPU tensors a bias is added after the convolution.
+
+    spconv fuses the bias into its inference kernels (``training=False``), which exist only on CUDA
+    ("bias and act don't support cpu"); its training path adds the bias afterwards. For the Native
+    algorithm (the only one on CPU) the ``training`` flag changes nothing else, so on CPU a conv with
+    bias takes the training path. CUDA tensors, and convs without bias, are untouched.
+    """
+    if not _CONV_CLASSES:
+        sp = spconv_module()
+
+        def forward(self, input, add_input=None):
+            training = self.training or (self.bias is not None and not input.features.is_cuda)
+            return self._conv_forward(training, input, self.weight, self.bias, add_input, name=self.name,
+                                      sparse_unique_name=self._sparse_unique_name, act_type=self.act_type,
+                                      act_alpha=self.act_alpha, act_beta=self.act_beta)
+
+        for name, base in (("SubMConv3d", sp.SubMConv3d), ("SparseConv3d", sp.SparseConv3d)):
+            _CONV_CLASSES[name] = type(name, (base,), {"forward": forward, "__module__": __name__})
+    return _CONV_CLASSES
+
+
 def subm_conv3d(in_channels: int, out_channels: int, kernel_size, *, padding=0, bias: bool = False,
                 indice_key: str | None = None):
-    sp = spconv_module()
-    return sp.SubMConv3d(in_channels, out_channels, kernel_size, padding=padding, bias=bias,
-                         indice_key=indice_key)
+    return _conv_classes()["SubMConv3d"](in_channels, out_channels, kernel_size, padding=padding, bias=bias,
+                                         indice_key=indice_key)
 
 
 def sparse_conv3d(in_channels: int, out_channels: int, kernel_size, *, stride=1, padding=0,
                   bias: bool = False, indice_key: str | None = None):
-    sp = spconv_module()
-    return sp.SparseConv3d(in_channels, out_channels, kernel_size, stride=stride, padding=padding,
-                           bias=bias, indice_key=indice_key)
+    return _conv_classes()["SparseConv3d"](in_channels, out_channels, kernel_size, stride=stride,
+                                           padding=padding, bias=bias, indice_key=indice_key)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -117,9 +117,9 @@ class Voxelizer(nn.Module):
         pts = points[:, 1:].float()
         for b in range(batch_size):
             cur = pts[frame == b].contiguous()
-            vox, coords, num, point_to_voxel = gen.generate_voxel_with_id(cur)
+            vox, coords, num = gen(cur)
             in_range = ((cur[:, :3] >= lo) & (cur[:, :3] < hi)).all(dim=1)
-            dropped.append(int((in_range & (point_to_voxel < 0)).sum()))
+            dropped.append(int(in_range.sum()) - int(num.sum()))
             all_vox.append(vox.clone())
             all_num.append(num.long())
             all_coords.append(torch.cat([coords.new_full((coords.shape[0], 1), b), coords], dim=1))
