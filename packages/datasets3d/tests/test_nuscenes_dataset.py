@@ -202,13 +202,16 @@ def test_cbgs_balances_class_frequencies():
     rng = np.random.default_rng(0)
     frames = [["car"] * 5] * 90 + [["car", "pedestrian"]] * 8 + [["bicycle"]] * 2
     idx = class_balanced_indices(frames, CLASS_NAMES, rng)
-    # N = 90 + 16 + 2 = 108 listings, K = 10: each present class gets int(108 / 10) = 10 draws
-    assert idx.shape == (30,)
+    # N = 98 + 8 + 2 = 108 listings over K = 3 occurring classes: each gets int(108 / 3) = 36 draws
+    assert idx.shape == (108,)
     drawn = [frames[i] for i in idx]
-    assert sum("bicycle" in f for f in drawn) == 10
-    assert sum("pedestrian" in f for f in drawn) >= 10
+    assert sum("bicycle" in f for f in drawn) == 36
+    assert sum("pedestrian" in f for f in drawn) >= 36
     # grouped in CLASS_NAMES order: car, then bicycle, then pedestrian
-    assert set(idx[:10]) <= set(range(98)) and set(idx[10:20]) <= {98, 99}
-    assert set(idx[20:]) <= set(range(90, 98))
+    assert set(idx[:36]) <= set(range(98)) and set(idx[36:72]) <= {98, 99}
+    assert set(idx[72:]) <= set(range(90, 98))
+    # all ten classes present: the reference formula int(N / 10) per class
+    ten = [[c] for c in CLASS_NAMES] * 3 + [["car"]] * 20
+    assert class_balanced_indices(ten, CLASS_NAMES, rng).shape == (10 * int(50 / 10),)
     with pytest.raises(ValueError, match="no frame contains"):
         class_balanced_indices([["van"]], CLASS_NAMES, rng)

@@ -18,9 +18,10 @@ def class_balanced_indices(frame_classes: Sequence[Iterable[str]], class_names: 
     rng:           source of the sampling (with replacement).
 
     Each frame is listed once per class it contains; class c with n_c listings out of N in total is
-    then sampled ``int(n_c * (1/K) / (n_c/N))`` = ``int(N/K)`` times (rounding as the reference
-    implementations do), so the expected share of every present class is 1/K. Classes that appear in
-    no frame cannot be balanced and are skipped. Returns int64 indices, grouped by class.
+    then sampled ``int(n_c * (1/K) / (n_c/N))`` = ``int(N/K)`` times, K being the number of classes
+    that occur (the reference implementations use all K classes and fail with a division by zero when
+    one is absent; with every class present both agree). Each occurring class so gets the same share.
+    Returns int64 indices, grouped by class in ``class_names`` order.
     """
     names = list(class_names)
     if not names:
@@ -33,12 +34,13 @@ def class_balanced_indices(frame_classes: Sequence[Iterable[str]], class_names: 
     total = sum(len(v) for v in lists.values())
     if total == 0:
         raise ValueError(f"frame_classes: no frame contains any of the classes {names}; nothing to balance")
+    present = sum(1 for v in lists.values() if v)
     chosen = []
     for name in names:
         frames = lists[name]
         if not frames:
             continue
-        ratio = (1.0 / len(names)) / (len(frames) / total)
+        ratio = (1.0 / present) / (len(frames) / total)
         count = int(len(frames) * ratio)
         chosen.append(rng.choice(np.asarray(frames, dtype=np.int64), size=count, replace=True))
     return np.concatenate(chosen) if chosen else np.zeros(0, dtype=np.int64)
