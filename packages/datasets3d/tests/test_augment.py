@@ -1,0 +1,202 @@
+"""Augmentation: global transforms keep points and boxes consistent; GT sampling pastes honestly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from apro3d.box_ops import iou_bev, points_in_boxes, points_in_boxes_mask
+from apro3d.datasets3d.augment import (
+    Compose,
+    GTDatabase,
+    GTSampler,
+    RandomFlipX,
+    RandomRotation,
+    RandomScaling,
+    build_gt_database,
+)
+from apro3d.datasets3d.frame import Frame
+from apro3d.datasets3d.kitti import KittiDataset
+
+CLASSES = ("Car", "Pedestrian", "Cyclist")
+
+
+def _inside_brute_force(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P, M) containment and (P, M) distance to the nearest face, in float64, by rotating each point
+    into each box's frame."""
+    p = points[:, None, :3].astype(np.float64) - boxes[None, :, :3].astype(np.float64)
+    c, s = np.cos(boxes[:, 6].astype(np.float64)), np.sin(boxes[:, 6].astype(np.float64))
+    lx = p[..., 0] * c + p[..., 1] * s
+    ly = -p[..., 0] * s + p[..., 1] * c
+    half = boxes[None, :, 3:6].astype(np.float64) / 2
+    d = np.stack([np.abs(lx), np.abs(ly), np.abs(p[..., 2])], axis=-1) - half
+    return np.all(d <= 0, axis=-1), np.min(np.abs(d), axis=-1)
+
+
+@st.composite
+def frames(draw):
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    m = draw(st.integers(0, 6))
+    boxes = np.c_[rng.uniform(-40, 40, (m, 2)), rng.uniform(-2, 1, m), rng.uniform(0.5, 5, (m, 3)),
+                  rng.uniform(-np.pi, np.pi, m)].astype(np.float32)
+    # points around and inside the boxes, plus background
+    pts = [rng.uniform(-45, 45, (200, 3))]
+    for b in boxes:
+        local = rng.uniform(-0.7, 0.7, (40, 3)) * b[3:6]
+        c, s = np.cos(b[6]), np.sin(b[6])
+        pts.append(np.c_[local[:, 0] * c - local[:, 1] * s + b[0], local[:, 0] * s + local[:, 1] * c + b[1],
+                         local[:, 2] + b[2]])
+    xyz = np.concatenate(pts)
+    points = np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float32)
+    names = np.array([CLASSES[i % 3] for i in range(m)])
+    return Frame("f", points, boxes, names, annotations={"label": np.arange(m) % 3,
+                                                         "bbox": np.zeros((m, 4), np.float32)})
+
+
+def _assert_membership_kept(before: Frame, after: Frame):
+    inside0, margin0 = _inside_brute_force(before.points, before.boxes)
+    inside1, margin1 = _inside_brute_force(after.points, after.boxes)
+    clear = (margin0 > 1e-3) & (margin1 > 1e-3)  # float32 rounding may move points on a face
+    np.testing.assert_array_equal(inside0[clear], inside1[clear])
+    assert inside0.any() or before.num_boxes == 0
+
+
+@settings(max_examples=40, deadline=None)
+@given(frame=frames(), angle=st.floats(-np.pi / 4, np.pi / 4), factor=st.floats(0.95, 1.05))
+def test_global_transforms_keep_points_in_their_boxes(frame, angle, factor):
+    for after in (RandomFlipX().apply(frame), RandomRotation().apply(frame, angle),
+                  RandomScaling().apply(frame, factor)):
+        _assert_membership_kept(frame, after)
+        assert after.points.dtype == np.float32 and after.boxes.dtype == np.float32
+        assert np.all(np.abs(after.boxes[:, 6]) <= np.pi + 1e-6)
+        assert "bbox" not in after.annotations and after.annotations["label"].tolist() == \
+            frame.annotations["label"].tolist()
+        np.testing.assert_array_equal(after.points[:, 3], frame.points[:, 3])  # intensity untouched
+
+
+@settings(max_examples=20, deadline=None)
+@given(frame=frames(), seed=st.integers(0, 2**32 - 1))
+def test_composed_random_pipeline_keeps_membership(frame, seed):
+    pipeline = Compose([RandomFlipX(0.5), RandomRotation(), RandomScaling()])
+    after = pipeline(frame, np.random.default_rng(seed))
+    _assert_membership_kept(frame, after)
+    again = pipeline(frame, np.random.default_rng(seed))
+    np.testing.assert_array_equal(after.points, again.points)
+
+
+def test_transforms_by_hand():
+    f = Frame("f", np.array([[1.0, 2.0, 0.5, 0.3]], np.float32),
+              np.array([[1.0, 2.0, 0.0, 4.0, 2.0, 1.5, 0.5, 1.0, -2.0]], np.float32), np.array(["Car"]),
+              annotations={"label": np.array([0])})
+    flipped = RandomFlipX().apply(f)
+    np.testing.assert_allclose(flipped.points[0], [1.0, -2.0, 0.5, 0.3])
+    np.testing.assert_allclose(flipped.boxes[0], [1.0, -2.0, 0.0, 4.0, 2.0, 1.5, -0.5, 1.0, 2.0])
+    rotated = RandomRotation().apply(f, np.pi / 2)
+    np.testing.assert_allclose(rotated.points[0], [-2.0, 1.0, 0.5, 0.3], atol=1e-6)
+    np.testing.assert_allclose(rotated.boxes[0], [-2.0, 1.0, 0.0, 4.0, 2.0, 1.5, 0.5 + np.pi / 2, 2.0, 1.0],
+                               atol=1e-6)
+    scaled = RandomScaling().apply(f, 1.04)
+    np.testing.assert_allclose(scaled.boxes[0, :6], np.array([1.0, 2.0, 0.0, 4.0, 2.0, 1.5]) * 1.04,
+                               rtol=1e-6)
+    assert scaled.boxes[0, 6] == pytest.approx(0.5)
+    assert scaled.meta["augmentations"] == ("scale(1.040000)",)
+    # p = 0 never flips, p = 1 always does
+    assert RandomFlipX(0.0)(f, np.random.default_rng(0)) is f
+    assert RandomFlipX(1.0)(f, np.random.default_rng(0)).points[0, 1] == -2.0
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: RandomFlipX(1.5), "p"),
+    (lambda: RandomRotation((1.0, -1.0)), "limits"),
+    (lambda: RandomScaling((0.0, 1.0)), "limits"),
+    (lambda: Compose([1]), "transforms"),
+])
+def test_transform_argument_errors(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+# ---------------------------------------------------------------------------------- GT database
+@pytest.fixture(scope="module")
+def kitti(kitti_samples):
+    return KittiDataset(kitti_samples, split="sample", classes=CLASSES)
+
+
+@pytest.fixture(scope="module")
+def database(kitti):
+    return build_gt_database(kitti)
+
+
+def test_database_holds_each_object_with_its_points(database, kitti):
+    # the data README lists per-box counts; Car/Pedestrian/Cyclist objects of 000008: six cars
+    rows = np.nonzero(database.frame_ids == "000008")[0]
+    assert database.num_points[rows].tolist() == [6035, 1900, 1041, 659, 55, 162]
+    assert set(database.names) == set(CLASSES)
+    expected = sum(int(np.isin(kitti.read_frame(i).names, CLASSES).sum()) for i in kitti.frame_ids)
+    assert len(database) == expected
+    k = int(rows[0])
+    pts = database.object_points(k)
+    inside = np.asarray(points_in_boxes_mask(pts, database.boxes[k:k + 1]))
+    assert inside.all()
+
+
+def test_database_save_load_round_trip(database, tmp_path):
+    path = tmp_path / "db.npz"
+    database.save(path)
+    again = GTDatabase.load(path)
+    for name in ("names", "boxes", "difficulty", "frame_ids", "points", "offsets"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(database, name))
+    (tmp_path / "bad.npz").write_bytes(b"nope")
+    with pytest.raises(ValueError, match="bad.npz"):
+        GTDatabase.load(tmp_path / "bad.npz")
+
+
+def test_gt_sampling_properties(database, kitti):
+    counts = {"Car": 15, "Pedestrian": 10, "Cyclist": 10}
+    sampler = GTSampler(database, CLASSES, counts, min_points={"Car": 20, "Pedestrian": 10, "Cyclist": 10})
+    for i in range(0, len(kitti), 3):
+        frame = kitti[i]
+        out = sampler(frame, np.random.default_rng(i))
+        new = out.annotations["gt_sampled"]
+        n0 = frame.num_boxes
+        assert not new[:n0].any() and new[n0:].all()
+        np.testing.assert_array_equal(out.boxes[:n0], frame.boxes)
+        # no two boxes overlap in BEV once sampled ones are added (originals may overlap each other)
+        iou = np.asarray(iou_bev(out.boxes, out.boxes))
+        assert np.all(iou[n0:, :][:, np.r_[0:n0]] == 0)
+        sub = iou[n0:, n0:]
+        np.fill_diagonal(sub, 0)
+        assert np.all(sub == 0)
+        # at most the wanted count per class, never fewer objects than before
+        for name, want in counts.items():
+            assert np.sum(out.names == name) <= max(want, int(np.sum(frame.names == name)))
+        assert out.annotations["label"].tolist() == [CLASSES.index(n) for n in out.names]
+        # each sampled box holds exactly the database points of its object (scene points removed)
+        sampled_boxes = out.boxes[n0:]
+        owner = np.asarray(points_in_boxes(out.points, sampled_boxes))
+        counts_in = np.bincount(owner[owner >= 0], minlength=len(sampled_boxes))
+        db_counts = [int(database.num_points[np.nonzero((database.boxes == b).all(axis=1))[0][0]])
+                     for b in sampled_boxes]
+        assert counts_in.tolist() == db_counts
+        assert min(db_counts, default=20) >= 10
+        # every scene point outside the sampled boxes survives
+        outside = np.asarray(points_in_boxes(frame.points, sampled_boxes)) < 0 if len(sampled_boxes) else \
+            np.ones(len(frame.points), bool)
+        assert len(out.points) == int(outside.sum()) + sum(db_counts)
+    assert out.num_boxes > frame.num_boxes
+
+
+def test_gt_sampling_is_reproducible_and_validates(database, kitti):
+    sampler = GTSampler(database, CLASSES, {"Car": 10}, min_points=5)
+    a = sampler(kitti[0], np.random.default_rng(5))
+    b = sampler(kitti[0], np.random.default_rng(5))
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.boxes, b.boxes)
+    with pytest.raises(ValueError, match="sample_counts"):
+        GTSampler(database, CLASSES, {"Tram": 3})
+    with pytest.raises(ValueError, match="min_points"):
+        GTSampler(database, CLASSES, {"Car": 3}, min_points={"Cyclist": 3})
+    with pytest.raises(ValueError, match="label"):
+        sampler(kitti.read_frame("000000"), np.random.default_rng(0))
