@@ -5,13 +5,18 @@ a torch tensor, zero-copy) and a numba stream, so the same code runs on a GPU an
 under ``NUMBA_ENABLE_CUDASIM=1``. The clipping is the CPU module's ``rect_inter_area`` compiled as a
 device function from the same Python source.
 
-Nothing is compiled or imported from ``numba.cuda`` until a launcher is first called.
+This module is imported only when a CUDA tensor (or the simulator test) needs it, never by
+``import apro3d.box_ops``; the kernels compile when a launcher is first called. ``cuda`` is a
+module global because the simulator swaps it in the kernels' globals.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+
+import numba
+from numba import cuda
 
 from ._iou_cpu import SCRATCH, rect_inter_area
 
@@ -22,9 +27,6 @@ MASK_BLOCK = 64  # NMS bitmask: one 64-bit word per thread, 64 columns per word
 
 @functools.cache
 def _kernels():
-    import numba
-    from numba import cuda
-
     f64 = numba.float64
     inter_area = cuda.jit(device=True)(rect_inter_area.py_func)
 
@@ -242,7 +244,6 @@ def launch_torch(launcher, *args) -> None:
     written in place).
     """
     import torch
-    from numba import cuda
 
     device = next(a.device for a in args if isinstance(a, torch.Tensor))
     index = device.index if device.index is not None else torch.cuda.current_device()
