@@ -256,3 +256,40 @@ def test_errors_name_the_argument():
         enlarge(good, -1.0)
     with pytest.raises(ValueError, match=r"extra_xyz: expected shape \(3,\)"):
         enlarge(good, np.zeros(2))
+
+
+def test_zero_dim_angles():
+    pts = np.array([[1.0, 0.0, 2.0], [0.0, 1.0, 3.0]])
+    expected = [[0.0, 1.0, 2.0], [-1.0, 0.0, 3.0]]
+    np.testing.assert_allclose(rotate_points_z(pts, np.array(math.pi / 2)), expected, atol=1e-12)
+    out = rotate_points_z(torch.from_numpy(pts), torch.tensor(math.pi / 2, dtype=torch.float64))
+    assert isinstance(out, torch.Tensor)
+    np.testing.assert_allclose(out.numpy(), expected, atol=1e-12)
+
+
+@pytest.mark.needs_cuda
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cuda_tensors_stay_on_the_device(dtype):
+    from apro3d.box_ops import PointResidualCoder, ResidualCoder
+
+    rng = np.random.default_rng(8)
+    boxes = torch.tensor(np.column_stack([rng.normal(size=(6, 3)), rng.uniform(1, 3, (6, 3)),
+                                          rng.uniform(-3, 3, (6, 1))]), dtype=dtype)
+    points = torch.tensor(rng.normal(size=(6, 5, 4)), dtype=dtype)
+    gpu_b, gpu_p = boxes.cuda(), points.cuda()
+    coder, pcoder = ResidualCoder(encode_angle_by_sincos=True), PointResidualCoder([[3.9, 1.6, 1.56]])
+    labels = torch.zeros(6, dtype=torch.int64)
+    pairs = [
+        (corners(gpu_b), corners(boxes)),
+        (bev_corners(gpu_b), bev_corners(boxes)),
+        (rotate_points_z(gpu_p, gpu_b[:, 6]), rotate_points_z(points, boxes[:, 6])),
+        (points_to_box_frame(gpu_p, gpu_b), points_to_box_frame(points, boxes)),
+        (limit_period(gpu_b[:, 6]), limit_period(boxes[:, 6])),
+        (enlarge(gpu_b, 0.5), enlarge(boxes, 0.5)),
+        (coder.encode(gpu_b, gpu_b.flip(0)), coder.encode(boxes, boxes.flip(0))),
+        (pcoder.encode(gpu_b, gpu_p[:, 0], labels.cuda()), pcoder.encode(boxes, points[:, 0], labels)),
+    ]
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for gpu, cpu in pairs:
+        assert gpu.is_cuda and gpu.dtype == dtype
+        torch.testing.assert_close(gpu.cpu(), cpu, atol=tol, rtol=tol)
