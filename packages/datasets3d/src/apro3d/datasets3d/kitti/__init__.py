@@ -11,7 +11,11 @@ _EXPORTS = {
     "KittiDataset": "dataset",
     "Calibration": "calibration",
     "evaluate": "metric",
+    "evaluate_labels": "metric",
     "write_results": "writer",
+    "KittiLabels": "labels",
+    "read_label_file": "labels",
+    "read_result_file": "labels",
 }
 
 __all__ = sorted(_EXPORTS)
