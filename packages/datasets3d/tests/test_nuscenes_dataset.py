@@ -215,3 +215,35 @@ def test_cbgs_balances_class_frequencies():
     assert class_balanced_indices(ten, CLASS_NAMES, rng).shape == (10 * int(50 / 10),)
     with pytest.raises(ValueError, match="no frame contains"):
         class_balanced_indices([["van"]], CLASS_NAMES, rng)
+
+
+def test_sweep_is_moved_by_poses_and_loses_ego_body_points(nuscenes_samples, tmp_path):
+    info, tables = real_sample_tables(nuscenes_samples, tmp_path)
+    # one earlier sweep, 0.05 s before, the ego vehicle 1.5 m further back along its own x and turned by 0.02 rad
+    e2g = np.array(info["ego2global"])
+    back = np.eye(4)
+    back[:3, :3] = Rotation.from_euler("z", 0.02).as_matrix()
+    back[0, 3] = -1.5
+    e2g_prev = e2g @ back
+    sweep_points = np.array([[0.5, -0.5, 0.1, 7, 3], [0.5, 3.0, 0.2, 8, 4], [5.0, 0.0, 1.0, 9, 5],
+                             [-0.99, 0.99, 0.0, 1, 1], [1.2, 0.0, -1.0, 2, 2]], dtype=np.float32)
+    (tmp_path / "sweeps" / "LIDAR_TOP").mkdir(parents=True)
+    (tmp_path / "sweeps" / "LIDAR_TOP" / "prev.pcd.bin").write_bytes(sweep_points.tobytes())
+    ts = tables["sample_data"][0]["timestamp"]
+    tables["ego_pose"].append({"token": "ego1", "timestamp": ts - 50000, "translation": e2g_prev[:3, 3].tolist(),
+                               "rotation": _quat_wxyz(e2g_prev[:3, :3])})
+    tables["sample_data"][0]["prev"] = "sd1"
+    tables["sample_data"].append(dict(tables["sample_data"][0], token="sd1", ego_pose_token="ego1",
+                                      timestamp=ts - 50000, is_key_frame=False, prev="", next="sd0",
+                                      filename="sweeps/LIDAR_TOP/prev.pcd.bin"))
+    write_tables(tmp_path, "v1.0-mini", tables)
+    frame = NuScenesDataset(tmp_path, "v1.0-mini", "mini_train", sweeps=10)[0]
+    assert frame.meta["num_scans"] == 2 and frame.points.shape[0] == 34688 + 3
+    l2e = np.array(info["lidar2ego"])
+    ref_from_sweep = np.linalg.inv(e2g @ l2e) @ e2g_prev @ l2e
+    kept = sweep_points[[1, 2, 4]]          # |x| < 1 and |y| < 1 (the ego body) removed
+    expected = kept[:, :3].astype(np.float64) @ ref_from_sweep[:3, :3].T + ref_from_sweep[:3, 3]
+    np.testing.assert_allclose(frame.points[34688:, :3], expected, atol=1e-5)
+    np.testing.assert_array_equal(frame.points[34688:, 3], kept[:, 3])
+    np.testing.assert_allclose(frame.points[34688:, 4], 0.05, atol=1e-7)
+    assert NuScenesDataset(tmp_path, "v1.0-mini", "mini_train", sweeps=1)[0].points.shape[0] == 34688
