@@ -119,3 +119,22 @@ def test_parse_lines_empty_and_concatenate():
     a = parse_label_lines([LINE, LINE])
     both = KittiLabels.concatenate([a, KittiLabels.empty(), a])
     assert len(both) == 4 and both.location.shape == (4, 3)
+
+
+def test_fast_and_line_by_line_parsers_agree(kitti_samples):
+    # well-formed files take a vectorised path; it must give exactly what the line parser gives
+    for path in sorted((kitti_samples / "training" / "label_2").glob("*.txt")):
+        lines = path.read_text().splitlines()
+        fast = parse_label_lines(lines)
+        rows = [parse_label_line(ln) for ln in lines if ln.strip()]
+        assert list(fast.type) == [r[0] for r in rows]
+        np.testing.assert_array_equal(fast.truncated, [r[1] for r in rows])
+        np.testing.assert_array_equal(fast.occluded, [r[2] for r in rows])
+        np.testing.assert_array_equal(fast.alpha, [r[3] for r in rows])
+        np.testing.assert_array_equal(fast.bbox, [r[4] for r in rows])
+        np.testing.assert_array_equal(fast.dimensions, [r[5] for r in rows])
+        np.testing.assert_array_equal(fast.location, [r[6] for r in rows])
+        np.testing.assert_array_equal(fast.rotation_y, [r[7] for r in rows])
+        assert fast.occluded.dtype == np.int64 and np.isnan(fast.score).all()
+    mixed = parse_label_lines([LINE, LINE + " 0.5"])  # 15 and 16 fields: line by line, score where given
+    assert np.isnan(mixed.score[0]) and mixed.score[1] == 0.5
