@@ -231,3 +231,17 @@ def test_cpu_use_imports_neither_numba_cuda_nor_torch():
             "assert not bad, bad\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
+
+
+def test_mixed_tiny_and_huge_boxes():
+    # the median box is 2 cm wide, yet a few 50 m boxes must not blow the grid up
+    rng = np.random.default_rng(9)
+    tiny = np.column_stack([rng.uniform(-50, 50, (60, 3)), np.full((60, 3), 0.02), rng.uniform(-3, 3, 60)])
+    huge = np.column_stack([rng.uniform(-50, 50, (40, 3)), rng.uniform(30, 50, (40, 3)),
+                            rng.uniform(-3, 3, 40)])
+    boxes = np.concatenate([tiny, huge])[rng.permutation(100)]
+    points = np.concatenate([tiny[:, :3] + rng.uniform(-0.01, 0.01, (60, 3)),
+                             rng.uniform(-60, 60, (3000, 3))])
+    ref = brute_force_mask(points, boxes)
+    np.testing.assert_array_equal(points_in_boxes_mask(points, boxes), ref)
+    np.testing.assert_array_equal(points_in_boxes(points, boxes), first_index(ref))

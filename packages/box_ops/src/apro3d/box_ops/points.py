@@ -103,8 +103,8 @@ def _build_grid(params):
     """Bin the boxes' BEV bounds into a uniform grid.
 
     Returns (grid_lo (2,), grid_hi (2,), inv_cell, nx, ny, cell_start (nx*ny+1,), cell_boxes):
-    the boxes whose
-    bounds touch cell ``c`` are ``cell_boxes[cell_start[c]:cell_start[c + 1]]``, ascending.
+    the boxes whose bounds touch cell ``c`` are ``cell_boxes[cell_start[c]:cell_start[c + 1]]``,
+    in ascending order.
     """
     m = params.shape[0]
     lo = np.empty((m, 2))
@@ -131,10 +131,21 @@ def _build_grid(params):
     width = grid_hi[0] - x0
     height = grid_hi[1] - y0
     # cells about half the median box extent: a box touches ~9 cells, a point meets few boxes;
-    # the grid is capped at 1024 x 1024 cells for scenes of tiny boxes far apart
+    # the grid is capped at 1024 x 1024 cells for scenes of tiny boxes far apart, and the cell
+    # doubles while the box-cell entries would exceed a budget (a few huge boxes among many
+    # small ones would otherwise cover millions of small cells each)
     cell = 0.5 * np.median(sides)
     cell = max(cell, width / 1024.0, height / 1024.0, 1e-6)
-    inv_cell = 1.0 / cell
+    budget = 64 * m + (1 << 20)
+    while True:
+        inv_cell = 1.0 / cell
+        entries = 0.0
+        for j in range(m):
+            entries += (np.floor((hi[j, 0] - x0) * inv_cell) - np.floor((lo[j, 0] - x0) * inv_cell) + 1.0) \
+                * (np.floor((hi[j, 1] - y0) * inv_cell) - np.floor((lo[j, 1] - y0) * inv_cell) + 1.0)
+        if entries <= budget:
+            break
+        cell *= 2.0
     nx = min(int(width * inv_cell) + 1, 1025)
     ny = min(int(height * inv_cell) + 1, 1025)
     counts = np.zeros(nx * ny + 1, dtype=np.int64)
