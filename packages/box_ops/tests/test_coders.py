@@ -191,5 +191,9 @@ def test_errors_name_the_argument():
         pc.encode(good, np.zeros((1, 3)), np.array([3]))
     with pytest.raises(ValueError, match="labels: expected an integer array"):
         pc.encode(good, np.zeros((1, 3)), np.array([0.0]))
+    with pytest.raises(ValueError, match=r"labels: expected a shape that broadcasts with \(2,\)"):
+        pc.encode(np.repeat(good, 2, axis=0), np.zeros((2, 3)), np.array([0, 1, 2]))
+    with pytest.raises(ValueError, match="labels: expected the same array kind as codes"):
+        pc.decode(np.zeros((1, 8)), np.zeros((1, 3)), torch.tensor([0]))
     with pytest.raises(ValueError, match=r"points: expected shape \(\*, >=3\)"):
         pc.decode(np.zeros((1, 8)), np.zeros((1, 2)), np.array([0]))

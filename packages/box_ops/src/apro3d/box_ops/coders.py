@@ -197,12 +197,17 @@ class PointResidualCoder:
         return f"PointResidualCoder(mean_sizes={self.config.mean_sizes}, " \
                f"use_mean_size={self.config.use_mean_size}, box_size={self.box_size})"
 
-    def _anchor_sizes(self, labels: Any, ref: Any) -> Any:
+    def _anchor_sizes(self, labels: Any, ref: Any, ref_name: str) -> Any:
         """(..., 3) mean sizes selected by 0-based labels, in ref's kind / dtype / device."""
         if labels is None:
             raise ValueError("labels: expected 0-based class labels (use_mean_size is True), got None")
         check_array(labels, "labels", (None,) * getattr(labels, "ndim", 0), floating=False)
-        check_same_kind(points=ref, labels=labels)
+        check_same_kind(**{ref_name: ref, "labels": labels})
+        try:
+            np.broadcast_shapes(tuple(labels.shape), tuple(ref.shape[:-1]))
+        except ValueError:
+            raise ValueError(f"labels: expected a shape that broadcasts with {tuple(ref.shape[:-1])} "
+                             f"({ref_name} without its last axis), got {describe(labels)}") from None
         kind_ok = str(labels.dtype).replace("torch.", "") in ("int64", "int32", "int16", "int8", "uint8")
         if not kind_ok:
             raise ValueError(f"labels: expected an integer array, got {describe(labels)}")
@@ -228,7 +233,7 @@ class PointResidualCoder:
         xg, yg, zg, dxg, dyg, dzg, rg, *cg = _cols(boxes)
         xa, ya, za = _cols(points[..., 0:3])
         if self.config.use_mean_size:
-            dxa, dya, dza = _cols(self._anchor_sizes(labels, boxes))
+            dxa, dya, dza = _cols(self._anchor_sizes(labels, boxes, "boxes"))
             diagonal = xp.sqrt(dxa * dxa + dya * dya)
             parts = [(xg - xa) / diagonal, (yg - ya) / diagonal, (zg - za) / dza,
                      xp.log(dxg / dxa), xp.log(dyg / dya), xp.log(dzg / dza)]
@@ -246,7 +251,7 @@ class PointResidualCoder:
         xa, ya, za = _cols(points[..., 0:3])
         xt, yt, zt, dxt, dyt, dzt, cos_t, sin_t, *ct = _cols(codes)
         if self.config.use_mean_size:
-            dxa, dya, dza = _cols(self._anchor_sizes(labels, codes))
+            dxa, dya, dza = _cols(self._anchor_sizes(labels, codes, "codes"))
             diagonal = xp.sqrt(dxa * dxa + dya * dya)
             parts = [xt * diagonal + xa, yt * diagonal + ya, zt * dza + za,
                      xp.exp(dxt) * dxa, xp.exp(dyt) * dya, xp.exp(dzt) * dza]
