@@ -183,7 +183,11 @@ def test_errors_name_the_argument():
         coder.encode(good * np.nan, good)
     with pytest.raises(ValueError, match="anchors: expected the same array kind as boxes"):
         coder.encode(good, torch.from_numpy(good))
+    with pytest.raises(ValueError, match=r"anchors: expected leading axes that broadcast with boxes's"):
+        coder.encode(np.repeat(good, 2, axis=0), np.repeat(good, 3, axis=0))
     pc = PointResidualCoder(MEAN_SIZES)
+    with pytest.raises(ValueError, match=r"points: expected leading axes that broadcast with codes's"):
+        pc.decode(np.zeros((2, 8)), np.zeros((3, 3)), np.array([0]))
     with pytest.raises(ValueError, match="labels: expected 0-based class labels"):
         pc.encode(good, np.zeros((1, 3)))
     with pytest.raises(ValueError,

@@ -48,6 +48,15 @@ def _check_positive_sizes(x: Any, name: str) -> None:
                              f"got min {float(to_numpy(sizes).min())}")
 
 
+def _check_broadcast(a: Any, a_name: str, b: Any, b_name: str) -> None:
+    """The leading axes of ``a`` and ``b`` (all but the last) must broadcast together."""
+    try:
+        np.broadcast_shapes(tuple(a.shape[:-1]), tuple(b.shape[:-1]))
+    except ValueError:
+        raise ValueError(f"{b_name}: expected leading axes that broadcast with {a_name}'s "
+                         f"{tuple(a.shape[:-1])}, got {describe(b)}") from None
+
+
 def _cols(x: Any) -> list[Any]:
     """Split the last axis into (..., 1) columns (views, differentiable)."""
     return [x[..., i:i + 1] for i in range(x.shape[-1])]
@@ -95,6 +104,7 @@ class ResidualCoder:
         _check_last(boxes, "boxes", self.box_size)
         _check_last(anchors, "anchors", self.box_size)
         check_same_kind(boxes=boxes, anchors=anchors)
+        _check_broadcast(boxes, "boxes", anchors, "anchors")
         _check_positive_sizes(boxes, "boxes")
         _check_positive_sizes(anchors, "anchors")
         xp = namespace(boxes)
@@ -115,6 +125,7 @@ class ResidualCoder:
         _check_last(codes, "codes", self.code_size)
         _check_last(anchors, "anchors", self.box_size)
         check_same_kind(codes=codes, anchors=anchors)
+        _check_broadcast(codes, "codes", anchors, "anchors")
         _check_positive_sizes(anchors, "anchors")
         xp = namespace(codes)
         xa, ya, za, dxa, dya, dza, ra, *ca = _cols(anchors)
@@ -228,6 +239,7 @@ class PointResidualCoder:
         _check_last(boxes, "boxes", self.box_size)
         _check_last(points, "points", ">=3")
         check_same_kind(boxes=boxes, points=points)
+        _check_broadcast(boxes, "boxes", points, "points")
         _check_positive_sizes(boxes, "boxes")
         xp = namespace(boxes)
         xg, yg, zg, dxg, dyg, dzg, rg, *cg = _cols(boxes)
@@ -247,6 +259,7 @@ class PointResidualCoder:
         _check_last(codes, "codes", self.code_size)
         _check_last(points, "points", ">=3")
         check_same_kind(codes=codes, points=points)
+        _check_broadcast(codes, "codes", points, "points")
         xp = namespace(codes)
         xa, ya, za = _cols(points[..., 0:3])
         xt, yt, zt, dxt, dyt, dzt, cos_t, sin_t, *ct = _cols(codes)
