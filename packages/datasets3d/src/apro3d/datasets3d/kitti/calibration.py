@@ -41,6 +41,19 @@ def _homogeneous(m: np.ndarray) -> np.ndarray:
     return out
 
 
+def _affine(points: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 ``points[:, :3] @ m[:, :3].T + m[:, 3]`` for a (3, 4) matrix, by columns.
+
+    (N, 3) @ (3, 3) goes through BLAS, whose threads make it tens of times slower than these
+    three fused multiply-adds on a busy machine.
+    """
+    x, y, z = (points[:, i].astype(np.float64) for i in range(3))
+    out = np.empty((points.shape[0], 3))
+    for r in range(3):
+        out[:, r] = x * m[r, 0] + y * m[r, 1] + z * m[r, 2] + m[r, 3]
+    return out
+
+
 def _check_points(points: np.ndarray, name: str) -> np.ndarray:
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3 or not np.issubdtype(points.dtype, np.floating):
@@ -143,16 +156,12 @@ class Calibration:
     def lidar_to_rect(self, points: np.ndarray) -> np.ndarray:
         """points: (N, >=3) LiDAR xyz (extra columns ignored) → (N, 3) rect, same float dtype."""
         points = _check_points(points, "points")
-        m = self.lidar_to_rect_matrix
-        out = points[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-        return out.astype(points.dtype, copy=False)
+        return _affine(points, self.lidar_to_rect_matrix[:3]).astype(points.dtype, copy=False)
 
     def rect_to_lidar(self, points: np.ndarray) -> np.ndarray:
         """points: (N, >=3) rect xyz → (N, 3) LiDAR, same float dtype."""
         points = _check_points(points, "points")
-        m = self.rect_to_lidar_matrix
-        out = points[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-        return out.astype(points.dtype, copy=False)
+        return _affine(points, self.rect_to_lidar_matrix[:3]).astype(points.dtype, copy=False)
 
     def rect_to_image(self, points: np.ndarray, camera: int = 2) -> tuple[np.ndarray, np.ndarray]:
         """points: (N, >=3) rect xyz → ((N, 2) pixels (u, v), (N,) depth in camera ``camera``).
@@ -161,8 +170,7 @@ class Calibration:
         points with depth <= 0 are meaningless (behind the camera).
         """
         points = _check_points(points, "points")
-        p = getattr(self, f"P{camera}")
-        h = points[:, :3].astype(np.float64) @ p[:, :3].T + p[:, 3]
+        h = _affine(points, getattr(self, f"P{camera}"))
         depth = h[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = h[:, :2] / depth[:, None]
@@ -170,7 +178,8 @@ class Calibration:
 
     def lidar_to_image(self, points: np.ndarray, camera: int = 2) -> tuple[np.ndarray, np.ndarray]:
         """points: (N, >=3) LiDAR xyz → ((N, 2) pixels, (N,) depth); see :meth:`rect_to_image`."""
-        return self.rect_to_image(self.lidar_to_rect(np.asarray(points, dtype=np.float64)), camera)
+        points = _check_points(points, "points")
+        return self.rect_to_image(_affine(points, self.lidar_to_rect_matrix[:3]), camera)
 
     def fov_mask(self, points: np.ndarray, image_shape: tuple[int, int], camera: int = 2) -> np.ndarray:
         """(N,) bool: points in front of camera ``camera`` that project into an image of

@@ -200,7 +200,10 @@ def scan(scene: TriangleScene, sensor_pose: np.ndarray, config: LidarConfig, rng
         raise ValueError(f"reflectivity: expected shape ({scene.num_objects},), got {reflectivity.shape}")
     rot, origin = pose[:3, :3], pose[:3, 3]
     local = config.directions()
-    world_dirs = local @ rot.T
+    # by columns: a (B*A, 3) @ (3, 3) product goes through BLAS, slow when its threads compete
+    world_dirs = np.empty_like(local)
+    for r in range(3):
+        world_dirs[..., r] = local[..., 0] * rot[r, 0] + local[..., 1] * rot[r, 1] + local[..., 2] * rot[r, 2]
     res = cast_rays(scene, origin, world_dirs, config.max_range)
 
     hit = res.hit_id != NO_HIT
