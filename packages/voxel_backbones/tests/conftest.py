@@ -39,6 +39,16 @@ def random_points(n_per_frame: int, batch_size: int, rng: torch.Generator, point
 
 
 @pytest.fixture(autouse=True)
+def _one_torch_thread():
+    # these tests run tiny tensors: on a shared 2-core machine, intra-op threads only add contention
+    # (an 8 x 8 conv is ~15x slower with 2 threads under load); restored so other packages are unaffected
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(autouse=True)
 def _quiet_spconv_dense_warning():
     # spconv 2.3.6's SparseConvTensor.dense() indexes with a list (a torch UserWarning, not ours)
     with warnings.catch_warnings():
