@@ -81,7 +81,8 @@ def bench_metric(samples: int, n_gt: int, n_pred: int) -> dict:
                                           + rng.normal(0, 0.5), b["translation"][2]],
                           detection_score=float(0.4 + 0.6 * rng.random())))
         gt[token], pred[token] = g, p
-    evaluate({t: gt[t] for t in list(gt)[:5]}, {t: pred[t] for t in list(gt)[:5]}, ego_positions=ego)  # compile
+    first = list(gt)[:5]
+    evaluate({t: gt[t] for t in first}, {t: pred[t] for t in first}, ego_positions=ego)  # compile
     start = time.perf_counter()
     metrics = evaluate(gt, {"meta": {}, "results": pred}, ego_positions=ego)
     return {"seconds": time.perf_counter() - start, "mAP": metrics["mean_ap"], "NDS": metrics["nd_score"],

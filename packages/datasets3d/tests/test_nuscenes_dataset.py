@@ -63,7 +63,8 @@ def real_sample_tables(nuscenes_samples: Path, root: Path) -> tuple[dict, dict]:
         rot = to_global[:3, :3] @ Rotation.from_euler("z", yaw).as_matrix()
         cat = CATEGORY_OF[inst["label"]]
         categories.setdefault(cat, {"token": f"cat{len(categories)}", "name": cat, "description": ""})
-        instances.append({"token": f"inst{i}", "category_token": categories[cat]["token"], "nbr_annotations": 1,
+        instances.append({"token": f"inst{i}", "category_token": categories[cat]["token"],
+                          "nbr_annotations": 1,
                           "first_annotation_token": f"ann{i}", "last_annotation_token": f"ann{i}"})
         anns.append({"token": f"ann{i}", "sample_token": info["sample_token"], "instance_token": f"inst{i}",
                      "visibility_token": "4", "attribute_tokens": [], "translation": centre[:3].tolist(),
@@ -80,7 +81,8 @@ def real_sample_tables(nuscenes_samples: Path, root: Path) -> tuple[dict, dict]:
         "scene": [{"token": "scene0", "log_token": "log0", "nbr_samples": 1, "name": "scene-0061",
                    "first_sample_token": info["sample_token"], "last_sample_token": info["sample_token"],
                    "description": ""}],
-        "sample": [{"token": info["sample_token"], "timestamp": ts, "prev": "", "next": "", "scene_token": "scene0"}],
+        "sample": [{"token": info["sample_token"], "timestamp": ts, "prev": "", "next": "",
+                    "scene_token": "scene0"}],
         "sample_data": [{"token": "sd0", "sample_token": info["sample_token"], "ego_pose_token": "ego0",
                          "calibrated_sensor_token": "cs0", "timestamp": ts, "fileformat": "pcd",
                          "is_key_frame": True, "height": 0, "width": 0, "filename": info["lidar_path"],
@@ -137,7 +139,8 @@ def test_real_keyframe_boxes_come_back_and_contain_their_points(nuscenes_samples
 def test_training_split_drops_boxes_without_points(nuscenes_samples, tmp_path):
     info, _ = real_sample_tables(nuscenes_samples, tmp_path)
     frame = NuScenesDataset(tmp_path, "v1.0-mini", "mini_train", sweeps=1)[0]
-    kept = [i for i in info["instances"] if i["label"] != "-1" and i["num_lidar_pts"] + i["num_radar_pts"] > 0]
+    kept = [i for i in info["instances"]
+            if i["label"] != "-1" and i["num_lidar_pts"] + i["num_radar_pts"] > 0]
     assert frame.num_boxes == len(kept) < 68
     assert np.all(frame.annotations["num_lidar_pts"] + frame.annotations["num_radar_pts"] > 0)
 
@@ -219,7 +222,7 @@ def test_cbgs_balances_class_frequencies():
 
 def test_sweep_is_moved_by_poses_and_loses_ego_body_points(nuscenes_samples, tmp_path):
     info, tables = real_sample_tables(nuscenes_samples, tmp_path)
-    # one earlier sweep, 0.05 s before, the ego vehicle 1.5 m further back along its own x and turned by 0.02 rad
+    # one earlier sweep 0.05 s before, the ego vehicle 1.5 m further back and turned by 0.02 rad
     e2g = np.array(info["ego2global"])
     back = np.eye(4)
     back[:3, :3] = Rotation.from_euler("z", 0.02).as_matrix()
@@ -230,7 +233,8 @@ def test_sweep_is_moved_by_poses_and_loses_ego_body_points(nuscenes_samples, tmp
     (tmp_path / "sweeps" / "LIDAR_TOP").mkdir(parents=True)
     (tmp_path / "sweeps" / "LIDAR_TOP" / "prev.pcd.bin").write_bytes(sweep_points.tobytes())
     ts = tables["sample_data"][0]["timestamp"]
-    tables["ego_pose"].append({"token": "ego1", "timestamp": ts - 50000, "translation": e2g_prev[:3, 3].tolist(),
+    tables["ego_pose"].append({"token": "ego1", "timestamp": ts - 50000,
+                               "translation": e2g_prev[:3, 3].tolist(),
                                "rotation": _quat_wxyz(e2g_prev[:3, :3])})
     tables["sample_data"][0]["prev"] = "sd1"
     tables["sample_data"].append(dict(tables["sample_data"][0], token="sd1", ego_pose_token="ego1",
@@ -247,3 +251,25 @@ def test_sweep_is_moved_by_poses_and_loses_ego_body_points(nuscenes_samples, tmp
     np.testing.assert_array_equal(frame.points[34688:, 3], kept[:, 3])
     np.testing.assert_allclose(frame.points[34688:, 4], 0.05, atol=1e-7)
     assert NuScenesDataset(tmp_path, "v1.0-mini", "mini_train", sweeps=1)[0].points.shape[0] == 34688
+
+
+def test_box_velocity_follows_the_devkit_time_limits(tmp_path):
+    from apro3d.datasets3d.nuscenes import NuScenesTables
+
+    stamps = [0, 1_000_000, 3_500_000, 4_000_000]          # µs: gaps 1.0 s, 2.5 s, 0.5 s
+    xs = [0.0, 2.0, 7.0, 8.0]
+    samples = [{"token": f"s{i}", "timestamp": ts, "prev": "", "next": "", "scene_token": "sc"}
+               for i, ts in enumerate(stamps)]
+    anns = [{"token": f"a{i}", "sample_token": f"s{i}", "translation": [x, 1.0, 0.0],
+             "prev": f"a{i - 1}" if i else "", "next": f"a{i + 1}" if i < 3 else ""}
+            for i, x in enumerate(xs)]
+    anns.append({"token": "lonely", "sample_token": "s0", "translation": [0.0, 0.0, 0.0],
+                 "prev": "", "next": ""})
+    write_tables(tmp_path, "v1.0-mini", {"sample": samples, "sample_annotation": anns})
+    t = NuScenesTables(tmp_path, "v1.0-mini")
+    v = {a["token"]: t.box_velocity(a) for a in t.table("sample_annotation")}
+    np.testing.assert_allclose(v["a0"], [2.0, 0.0, 0.0])      # forward difference over 1.0 s <= 1.5 s
+    assert np.isnan(v["a1"]).all()                            # centred over 3.5 s > 2 x 1.5 s
+    np.testing.assert_allclose(v["a2"], [6.0 / 3.0, 0.0, 0.0])  # centred over 3.0 s: allowed
+    np.testing.assert_allclose(v["a3"], [2.0, 0.0, 0.0])      # backward over 0.5 s
+    assert np.isnan(v["lonely"]).all()

@@ -101,7 +101,8 @@ def _accumulate(gt, pred, class_name, dist_th):
             md["vel_err"].append(np.linalg.norm(np.array(p["velocity"]) - np.array(g["velocity"])))
             md["scale_err"].append(1 - _scale_iou(g, p))
             period = np.pi if class_name == "barrier" else 2 * np.pi
-            md["orient_err"].append(abs(_angle_diff(_quat_yaw(g["rotation"]), _quat_yaw(p["rotation"]), period)))
+            yaw_g, yaw_p = _quat_yaw(g["rotation"]), _quat_yaw(p["rotation"])
+            md["orient_err"].append(abs(_angle_diff(yaw_g, yaw_p, period)))
             md["attr_err"].append(1 - (np.nan if g["attribute_name"] == ""
                                        else float(g["attribute_name"] == p["attribute_name"])))
             md["conf"].append(p["detection_score"])
@@ -192,7 +193,8 @@ def box(name, x, y, score=None, yaw=0.0, size=(1.0, 2.0, 1.5), vel=(0.0, 0.0), a
         attr = {"car": "vehicle.parked", "pedestrian": "pedestrian.standing", "bicycle": "cycle.with_rider",
                 "motorcycle": "cycle.with_rider", "truck": "vehicle.parked", "bus": "vehicle.moving",
                 "trailer": "vehicle.parked", "construction_vehicle": "vehicle.parked"}.get(name, "")
-    b = {"translation": [x, y, z], "size": list(size), "rotation": [math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)],
+    b = {"translation": [x, y, z], "size": list(size),
+         "rotation": [math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)],
          "velocity": list(vel), "detection_name": name, "attribute_name": attr}
     if score is not None:
         b["detection_score"] = score
@@ -313,7 +315,8 @@ def test_filters_range_points_and_bike_racks():
         box("bicycle", 110.5, 200.2, z=3.0, score=0.8),
     ]}
     m = evaluate(gt, pred, ego_positions=ego, bike_racks={"s1": [rack]})
-    assert m["label_aps"]["pedestrian"]["4.0"] == 0.0 and m["label_tp_errors"]["pedestrian"]["trans_err"] == 1.0
+    assert m["label_aps"]["pedestrian"]["4.0"] == 0.0
+    assert m["label_tp_errors"]["pedestrian"]["trans_err"] == 1.0
     assert m["label_aps"]["bicycle"]["0.5"] == pytest.approx(1.0, abs=1e-12)
     # car: TP (0.9) and FP (0.9, later -> first): p(r) = r / 2 as in the cross-sample tie case
     assert m["label_aps"]["car"]["0.5"] == pytest.approx(ap_of_curve(lambda i: i / 200), abs=1e-12)
@@ -399,9 +402,9 @@ def scenes(draw):
             b = box(name, ego[token][0] + draw(coord) + far, ego[token][1] + draw(coord),
                     yaw=draw(st.sampled_from([0.0, 0.5, -2.0, 3.1])),
                     size=(draw(st.sampled_from([0.5, 1.0, 2.0])), draw(st.sampled_from([1.0, 4.0])), 1.5),
-                    vel=(draw(st.sampled_from([0.0, 1.0, float("nan")])) if is_gt else draw(st.sampled_from([0.0, 2.0])),
-                         0.5),
-                    attr=draw(st.sampled_from(["", "vehicle.moving", "cycle.with_rider", "pedestrian.moving"])),
+                    vel=(draw(st.sampled_from([0.0, 1.0, float("nan")] if is_gt else [0.0, 2.0])), 0.5),
+                    attr=draw(st.sampled_from(["", "vehicle.moving", "cycle.with_rider",
+                                               "pedestrian.moving"])),
                     z=draw(st.sampled_from([0.0, 0.5])))
             if is_gt:
                 pts = draw(st.sampled_from([None, None, 0, 4]))
@@ -444,7 +447,8 @@ def _random_case(seed, n_samples=20):
             g = box(name, x, y, yaw=yaw, vel=tuple(v), size=tuple(rng.uniform(0.5, 4, 3)))
             gt[t].append(g)
             if rng.random() < 0.8:
-                pred[t].append(box(name, x + rng.normal(0, 0.8), y + rng.normal(0, 0.8), yaw=yaw + rng.normal(0, 0.3),
+                pred[t].append(box(name, x + rng.normal(0, 0.8), y + rng.normal(0, 0.8),
+                                   yaw=yaw + rng.normal(0, 0.3),
                                    vel=tuple(v + rng.normal(0, 0.5, 2)), score=float(rng.random()),
                                    size=tuple(np.array(g["size"]) * rng.uniform(0.8, 1.2, 3))))
         for _ in range(rng.integers(0, 4)):
@@ -463,7 +467,8 @@ def _rigid(boxes_by_sample, angle, shift):
             vx, vy = b["velocity"]
             w, qx, qy, qz = b["rotation"]
             rot = [math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)]
-            q = [rot[0] * w - rot[3] * qz, rot[0] * qx - rot[3] * qy, rot[0] * qy + rot[3] * qx, rot[0] * qz + rot[3] * w]
+            q = [rot[0] * w - rot[3] * qz, rot[0] * qx - rot[3] * qy,
+                 rot[0] * qy + rot[3] * qx, rot[0] * qz + rot[3] * w]
             out[t].append(dict(b, translation=[c * x - s * y + shift[0], s * x + c * y + shift[1], z],
                                velocity=[c * vx - s * vy, s * vx + c * vy], rotation=q))
     return out

@@ -141,8 +141,9 @@ def test_perfect_predictions_score_one(synthetic, tmp_path):
             np.testing.assert_allclose(p["size"], g["size"], atol=1e-5)
             np.testing.assert_allclose(np.abs(np.dot(p["rotation"], g["rotation"])), 1.0, atol=1e-6)
             np.testing.assert_allclose(p["velocity"], g["velocity"], atol=1e-4)
+    ranges = CVPR_2019.class_range
     present = {b["detection_name"] for boxes in gt["results"].values() for b in boxes  # evaluated GT
-               if b["num_pts"] > 0 and np.hypot(*b["ego_translation"][:2]) < CVPR_2019.class_range[b["detection_name"]]}
+               if b["num_pts"] > 0 and np.hypot(*b["ego_translation"][:2]) < ranges[b["detection_name"]]}
     assert {"car", "pedestrian"} <= present
     config = DetectionConfig(class_range={c: r for c, r in CVPR_2019.class_range.items() if c in present})
     m = evaluate(gt, preds, config=config)
@@ -161,8 +162,9 @@ def test_cli_from_dataset_root(synthetic, tmp_path):
     sub["results"] = {tok: sub["results"][tok] for tok in ds.sample_tokens}
     path.write_text(json.dumps(sub))
     out = tmp_path / "metrics.json"
-    r = subprocess.run([sys.executable, "-m", "apro3d.datasets3d.nuscenes.eval", "--root", str(synthetic.root),
-                        "--version", "v1.0-mini", "--split", "mini_train", str(path), "--json", str(out)],
+    r = subprocess.run([sys.executable, "-m", "apro3d.datasets3d.nuscenes.eval",
+                        "--root", str(synthetic.root), "--version", "v1.0-mini", "--split", "mini_train",
+                        str(path), "--json", str(out)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     metrics = json.loads(out.read_text())

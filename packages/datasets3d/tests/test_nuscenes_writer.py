@@ -33,7 +33,8 @@ def test_boxes_go_to_the_global_frame(tilt, ego_yaw, heading, x, y):
     assert out["size"] == [1.8, 4.0, 1.5]
     w, qx, qy, qz = out["rotation"]
     expected = Rotation.from_matrix(to_global[:3, :3]) * Rotation.from_euler("z", heading)
-    assert abs(np.dot(Rotation.from_quat([qx, qy, qz, w]).as_quat(), expected.as_quat())) == pytest.approx(1.0)
+    got = Rotation.from_quat([qx, qy, qz, w]).as_quat()
+    assert abs(np.dot(got, expected.as_quat())) == pytest.approx(1.0)
     np.testing.assert_allclose(out["velocity"], (to_global[:3, :3] @ [3.0, -1.0, 0.0])[:2], atol=1e-9)
     assert out["attribute_name"] == "vehicle.moving" and out["detection_score"] == 0.7
 

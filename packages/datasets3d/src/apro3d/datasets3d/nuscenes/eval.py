@@ -19,7 +19,8 @@ from pathlib import Path
 from .._io import write_text_atomic
 from .metric import TP_METRICS, evaluate, evaluate_split, load_json_boxes
 
-_SHORT = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE", "attr_err": "mAAE"}
+_SHORT = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE",
+          "attr_err": "mAAE"}
 
 
 def format_metrics(metrics: dict) -> str:

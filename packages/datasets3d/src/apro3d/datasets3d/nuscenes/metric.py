@@ -135,7 +135,8 @@ def _check_box(what: str, token: str, i: int, box: Any, is_gt: bool) -> None:
         raise _bad(what, token, i, "rotation", "a non-zero quaternion [w, x, y, z]", box["rotation"])
     numbers("velocity", 2, finite=False)
     if box.get("detection_name") not in _NAME_INDEX:
-        raise _bad(what, token, i, "detection_name", f"one of {list(DETECTION_NAMES)}", box.get("detection_name"))
+        raise _bad(what, token, i, "detection_name", f"one of {list(DETECTION_NAMES)}",
+                   box.get("detection_name"))
     if box.get("attribute_name", "missing") not in _ATTR_INDEX:
         raise _bad(what, token, i, "attribute_name", f"'' or one of {list(ATTRIBUTE_NAMES)}",
                    box.get("attribute_name", "missing"))
@@ -155,7 +156,8 @@ def _parse(what: str, mapping: Mapping[str, Sequence[Mapping]], sample_ids: Mapp
     all_ego = True
     for token, boxes in mapping.items():
         if not isinstance(boxes, (list, tuple)):
-            raise ValueError(f"{what}: sample {token!r}: expected a list of boxes, got {type(boxes).__name__}")
+            raise ValueError(f"{what}: sample {token!r}: expected a list of boxes, "
+                             f"got {type(boxes).__name__}")
         if len(boxes) > max_boxes:
             raise ValueError(f"{what}: sample {token!r}: {len(boxes)} boxes, but at most {max_boxes} per "
                              "sample are allowed (keep the highest-scoring ones)")
@@ -213,7 +215,8 @@ def _parse(what: str, mapping: Mapping[str, Sequence[Mapping]], sample_ids: Mapp
 def _unwrap(data: Any, what: str) -> tuple[Mapping, Mapping | None, Mapping | None]:
     """(boxes per sample, ego_positions, bike_racks) from a plain mapping or a ``{"results": ...}`` file."""
     if not isinstance(data, Mapping):
-        raise ValueError(f"{what}: expected a mapping of sample tokens to box lists, got {type(data).__name__}")
+        raise ValueError(f"{what}: expected a mapping of sample tokens to box lists, "
+                         f"got {type(data).__name__}")
     if isinstance(data.get("results"), Mapping):
         return data["results"], data.get("ego_positions"), data.get("bike_racks")
     return data, None, None
@@ -364,7 +367,8 @@ def evaluate(gt: Mapping, predictions: Mapping, *, ego_positions: Mapping[str, S
     extra = [t for t in pred_map if t not in sample_ids]
     if missing or extra:
         raise ValueError(f"predictions: expected exactly the {len(tokens)} GT samples; "
-                         f"{len(missing)} missing (e.g. {missing[:3]}), {len(extra)} unknown (e.g. {extra[:3]})")
+                         f"{len(missing)} missing (e.g. {missing[:3]}), "
+                         f"{len(extra)} unknown (e.g. {extra[:3]})")
     gtb = _parse("gt", gt_map, sample_ids, True, np.iinfo(np.int64).max)
     pdb = _parse("predictions", pred_map, sample_ids, False, config.max_boxes_per_sample)
 
@@ -455,7 +459,8 @@ def evaluate(gt: Mapping, predictions: Mapping, *, ego_positions: Mapping[str, S
 
     mean_dist_aps = {c: float(np.mean(list(d.values()))) for c, d in label_aps.items()}
     mean_ap = float(np.mean(list(mean_dist_aps.values())))
-    tp_errors = {m: float(np.nanmean([label_tp_errors[c][m] for c in config.class_names])) for m in TP_METRICS}
+    tp_errors = {m: float(np.nanmean([label_tp_errors[c][m] for c in config.class_names]))
+                 for m in TP_METRICS}
     tp_scores = {m: max(0.0, 1.0 - tp_errors[m]) for m in TP_METRICS}
     nd_score = float(config.mean_ap_weight * mean_ap + np.sum(list(tp_scores.values())))
     nd_score /= float(config.mean_ap_weight + len(tp_scores))

@@ -12,7 +12,8 @@ placed in a random global frame (large coordinates, as in nuScenes). Written::
     OUT/v1.0-mini/*.json                                   the 13 tables
 
 Scenes take the v1.0-mini scene names, alternating so that two scenes give one of each split:
-``mini_train[0]``, ``mini_val[0]``, the other ``mini_train`` names, then ``mini_val[1]`` (10 at most). The scanner's minimum range (2.5 m) keeps every return
+``mini_train[0]``, ``mini_val[0]``, the other ``mini_train`` names, then ``mini_val[1]`` (10 at
+most). The scanner's minimum range (2.5 m) keeps every return
 outside the reader's 1 m ego-body filter, and the ego body itself is not modelled.
 """
 
@@ -119,7 +120,8 @@ def generate_nuscenes(out: str | Path, scenes: int = 2, keyframes: int = 3, swee
     t["sensor"].append({"token": _token("sensor", "LIDAR_TOP"), "channel": "LIDAR_TOP", "modality": "lidar"})
     t["attribute"] = [{"token": _token("attribute", a), "name": a, "description": ""} for a in _ATTRIBUTES]
     attr_token = {r["name"]: r["token"] for r in t["attribute"]}
-    t["category"] = [{"token": _token("category", c), "name": c, "description": ""} for c in _CATEGORY.values()]
+    t["category"] = [{"token": _token("category", c), "name": c, "description": ""}
+                     for c in _CATEGORY.values()]
     cat_token = {r["name"]: r["token"] for r in t["category"]}
     t["visibility"] = [{"token": str(i), "level": lvl, "description": ""}
                        for i, lvl in enumerate(("v0-40", "v40-60", "v60-80", "v80-100"), start=1)]
@@ -142,7 +144,8 @@ def generate_nuscenes(out: str | Path, scenes: int = 2, keyframes: int = 3, swee
         log_token, scene_token = _token("log", seed, si), _token("scene", seed, si)
         t["log"].append({"token": log_token, "logfile": log, "vehicle": "synthetic",
                          "date_captured": "2026-01-01", "location": "synthetic"})
-        global_from_world = _pose(rng.uniform(-np.pi, np.pi), (rng.uniform(300, 1800), rng.uniform(300, 1800), 0))
+        global_from_world = _pose(rng.uniform(-np.pi, np.pi),
+                                  (rng.uniform(300, 1800), rng.uniform(300, 1800), 0.0))
         # motion of each object: constant velocity along its heading for some road users
         vel_world = np.zeros((len(scene.objects), 3))
         for oi, obj in enumerate(scene.objects):

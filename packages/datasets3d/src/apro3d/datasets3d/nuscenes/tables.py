@@ -166,9 +166,8 @@ class NuScenesTables:
             table = {}
             for ann in self.table("sample_annotation"):
                 table.setdefault(self.string("sample_annotation", ann, "sample_token"), []).append(ann)
-            for sample_token_ in table:
-                self.get("sample", sample_token_, source=("sample_annotation", table[sample_token_][0]["token"],
-                                                          "sample_token"))
+            for token, anns in table.items():
+                self.get("sample", token, source=("sample_annotation", anns[0]["token"], "sample_token"))
             self._derived["anns"] = table
         return table.get(sample_token, [])
 
@@ -180,7 +179,8 @@ class NuScenesTables:
     def attribute_names(self, ann: dict) -> list[str]:
         names = []
         for token in self.strings("sample_annotation", ann, "attribute_tokens"):
-            attr = self.get("attribute", token, source=("sample_annotation", ann["token"], "attribute_tokens"))
+            attr = self.get("attribute", token,
+                            source=("sample_annotation", ann["token"], "attribute_tokens"))
             names.append(self.string("attribute", attr, "name"))
         return names
 
@@ -208,7 +208,8 @@ class NuScenesTables:
         if time_diff > max_time_diff:
             return np.full(3, np.nan)
         if not time_diff > 0:
-            raise TableError(f"nuScenes table 'sample_annotation' token {ann['token']!r}: fields 'prev'/'next': "
+            raise TableError(f"nuScenes table 'sample_annotation' token {ann['token']!r}: "
+                             f"fields 'prev'/'next': "
                              f"neighbouring annotations must have later/earlier sample timestamps, "
                              f"got a time difference of {time_diff} s")
         return pos_diff / time_diff
