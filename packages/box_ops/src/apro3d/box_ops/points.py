@@ -11,9 +11,9 @@ Where it runs:
   axis-aligned BEV bounds are binned into a uniform grid (a CSR list of box ids per cell, ids
   ascending), so each point is tested exactly only against the few boxes whose bounds share its
   cell; points in empty cells cost one lookup.
-- CUDA tensors: a ``numba.cuda`` kernel (one thread per point, every box tested), reading the
-  tensors zero-copy and launched on torch's current stream. ``numba.cuda`` is imported on first
-  use only.
+- CUDA tensors: ``numba.cuda`` kernels (``_points_cuda``: one thread per point testing every box
+  for the index, one thread per point-box pair for the mask), reading the tensors zero-copy and
+  launched on torch's current stream. ``numba.cuda`` is imported on first use only.
 
 All tests are computed in float64 whatever the input dtype, from box parameters (centre, half
 sizes, cos/sin of the heading) prepared once per call.
