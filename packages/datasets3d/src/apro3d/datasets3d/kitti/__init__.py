@@ -10,6 +10,9 @@ import importlib
 _EXPORTS = {
     "KittiDataset": "dataset",
     "Calibration": "calibration",
+    "CalibrationError": "calibration",
+    "kitti_difficulty": "dataset",
+    "read_velodyne": "dataset",
     "evaluate": "metric",
     "evaluate_labels": "metric",
     "write_results": "writer",
