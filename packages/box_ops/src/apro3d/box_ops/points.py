@@ -186,6 +186,7 @@ def _cell_of(px, py, grid_lo, grid_hi, inv_cell, nx, ny):
 
 
 _BLOCK = 4096  # points per parallel task
+_PARALLEL_FROM = 4 * _BLOCK  # fewer points run on the calling thread only
 
 
 @numba.njit(cache=True, parallel=True)
@@ -240,7 +241,17 @@ def _run_cpu(points_np: np.ndarray, params: np.ndarray, mask: bool) -> np.ndarra
     out = np.empty((n, m), dtype=np.bool_) if mask else np.empty(n, dtype=np.int64)
     grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes = _build_grid(params)
     kernel = _mask_cpu if mask else _first_box_cpu
-    kernel(points_np, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes, out)
+    args = (points_np, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes, out)
+    if n < _PARALLEL_FROM:
+        # a few thousand points take tens of microseconds: waking the thread pool costs more
+        threads = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+            kernel(*args)
+        finally:
+            numba.set_num_threads(threads)
+    else:
+        kernel(*args)
     return out
 
 
