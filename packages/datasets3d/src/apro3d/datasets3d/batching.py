@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from apro3d.datasets3d.cropping import crop_to_range
+from apro3d.datasets3d.cropping import check_point_cloud_range, crop_to_range
 from apro3d.datasets3d.frame import Frame
 
 __all__ = ["FrameBatch", "TorchFrameDataset", "collate_frames"]
@@ -114,10 +114,8 @@ class TorchFrameDataset(torch.utils.data.Dataset):
         self.augmentation = augmentation
         self.seed = int(seed)
         self.epoch = 0
-        self.point_cloud_range = None if point_cloud_range is None else tuple(point_cloud_range)
-        if self.point_cloud_range is not None:
-            crop_to_range(Frame("check", np.zeros((0, 4), np.float32), np.zeros((0, 7), np.float32),
-                                np.zeros(0, dtype=str)), self.point_cloud_range)  # validates early
+        self.point_cloud_range = None if point_cloud_range is None else \
+            tuple(check_point_cloud_range(point_cloud_range).tolist())
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from apro3d.datasets3d.cropping import crop_to_range
+from apro3d.datasets3d.cropping import check_point_cloud_range, crop_to_range
 from apro3d.datasets3d.frame import Frame
 from apro3d.datasets3d.kitti.calibration import Calibration
 from apro3d.datasets3d.kitti.labels import KittiLabels, read_label_file
@@ -146,14 +146,8 @@ class KittiDataset:
             raise ValueError(f"classes: expected distinct names, got {classes}")
         self.classes = classes
         self.fov_only = bool(fov_only)
-        if point_cloud_range is not None:
-            pcr = np.asarray(point_cloud_range, dtype=np.float64)
-            if pcr.shape != (6,) or not np.all(pcr[3:] > pcr[:3]):
-                raise ValueError(f"point_cloud_range: expected (x_min, y_min, z_min, x_max, y_max, z_max) "
-                                 f"with max > min, got {point_cloud_range}")
-            self.point_cloud_range = pcr
-        else:
-            self.point_cloud_range = None
+        self.point_cloud_range = None if point_cloud_range is None else \
+            check_point_cloud_range(point_cloud_range)
         if velodyne not in ("velodyne", "velodyne_reduced"):
             raise ValueError(f"velodyne: expected 'velodyne' or 'velodyne_reduced', got {velodyne!r}")
         self.velodyne = velodyne
