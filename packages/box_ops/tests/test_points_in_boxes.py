@@ -60,7 +60,8 @@ def random_scene(rng: np.random.Generator, n_boxes: int, n_points: int, dtype=np
 @pytest.mark.parametrize("kind", ["numpy", "torch"])
 def test_random_scenes_equal_brute_force(dtype, kind):
     rng = np.random.default_rng(7)
-    for n_boxes, n_points in [(1, 500), (13, 3000), (64, 4000)]:
+    # 40000 points take the multi-threaded path (16384 and more), the others the calling thread's
+    for n_boxes, n_points in [(1, 500), (13, 3000), (64, 4000), (64, 40000)]:
         points, boxes = random_scene(rng, n_boxes, n_points, dtype)
         ref = brute_force_mask(points, boxes)
         assert 0 < ref.sum() < ref.size  # the scene exercises both outcomes
