@@ -33,11 +33,11 @@ _ABS_SLACK = 1e-12
 
 
 @njit(cache=True, inline="always")
-def rect_inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py, qx, qy):
+def rect_inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py):
     """Area of A ∩ B for A = [-ahx, ahx] x [-ahy, ahy] and B centred at (tx, ty) in A's frame,
     turned by the angle with cosine ``c`` and sine ``s`` relative to A, half sizes (bhx, bhy).
 
-    ``px, py, qx, qy``: float64 scratch of length ``SCRATCH`` (ping-pong polygon buffers).
+    ``px, py``: float64 scratch of shape (2, SCRATCH): two polygon buffers, used in turn.
     """
     ac = abs(c)
     as_ = abs(s)
@@ -64,72 +64,54 @@ def rect_inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py, qx, qy):
     sx = s * bhx
     cy = c * bhy
     sy = s * bhy
-    px[0] = tx + cx - sy
-    py[0] = ty + sx + cy
-    px[1] = tx - cx - sy
-    py[1] = ty - sx + cy
-    px[2] = tx - cx + sy
-    py[2] = ty - sx - cy
-    px[3] = tx + cx + sy
-    py[3] = ty + sx - cy
+    px[0, 0] = tx + cx - sy
+    py[0, 0] = ty + sx + cy
+    px[0, 1] = tx - cx - sy
+    py[0, 1] = ty - sx + cy
+    px[0, 2] = tx - cx + sy
+    py[0, 2] = ty - sx - cy
+    px[0, 3] = tx + cx + sy
+    py[0, 3] = ty + sx - cy
     n = 4
     for side in range(4):
-        # side 0: x <= ahx, 1: -x <= ahx, 2: y <= ahy, 3: -y <= ahy
-        if side < 2:
-            lim = ahx
-        else:
-            lim = ahy
-        sign = 1.0 if side % 2 == 0 else -1.0
+        # side 0: x <= ahx, 1: -x <= ahx, 2: y <= ahy, 3: -y <= ahy; read row src, write row dst
+        src = side & 1
+        dst = 1 - src
         use_x = side < 2
+        lim = ahx if use_x else ahy
+        sign = 1.0 if src == 0 else -1.0
         m = 0
+        ix = px[src, n - 1]
+        iy = py[src, n - 1]
+        vi = sign * (ix if use_x else iy)
         for k in range(n):
-            kp = k - 1 if k > 0 else n - 1
-            if side % 2 == 0:
-                ix = px[kp]
-                iy = py[kp]
-                jx = px[k]
-                jy = py[k]
-            else:
-                ix = qx[kp]
-                iy = qy[kp]
-                jx = qx[k]
-                jy = qy[k]
-            vi = sign * (ix if use_x else iy)
+            jx = px[src, k]
+            jy = py[src, k]
             vj = sign * (jx if use_x else jy)
-            in_i = vi <= lim
-            in_j = vj <= lim
-            if in_i != in_j:
+            if (vi <= lim) != (vj <= lim) and m < SCRATCH:
                 t = (lim - vi) / (vj - vi)
                 if use_x:
-                    nx = sign * lim
-                    ny = iy + t * (jy - iy)
+                    px[dst, m] = sign * lim
+                    py[dst, m] = iy + t * (jy - iy)
                 else:
-                    nx = ix + t * (jx - ix)
-                    ny = sign * lim
-                if m < SCRATCH:
-                    if side % 2 == 0:
-                        qx[m] = nx
-                        qy[m] = ny
-                    else:
-                        px[m] = nx
-                        py[m] = ny
-                    m += 1
-            if in_j and m < SCRATCH:
-                if side % 2 == 0:
-                    qx[m] = jx
-                    qy[m] = jy
-                else:
-                    px[m] = jx
-                    py[m] = jy
+                    px[dst, m] = ix + t * (jx - ix)
+                    py[dst, m] = sign * lim
                 m += 1
+            if vj <= lim and m < SCRATCH:
+                px[dst, m] = jx
+                py[dst, m] = jy
+                m += 1
+            ix = jx
+            iy = jy
+            vi = vj
         n = m
         if n < 3:
             return 0.0
-    # After four sides (even count of swaps) the polygon is back in (px, py).
+    # After four sides the clipped polygon is back in row 0.
     acc = 0.0
     for k in range(n):
         kn = k + 1 if k + 1 < n else 0
-        acc += px[k] * py[kn] - px[kn] * py[k]
+        acc += px[0, k] * py[0, kn] - px[0, kn] * py[0, k]
     inter = 0.5 * abs(acc)
     if inter > area_a:
         inter = area_a
@@ -189,7 +171,7 @@ def box_params(boxes):
 
 
 @njit(cache=True, inline="always")
-def pair_inter_bev(pa, i, pb, j, px, py, qx, qy):
+def pair_inter_bev(pa, i, pb, j, px, py):
     """Exact BEV intersection area of box i of params ``pa`` and box j of params ``pb``."""
     ca = pa[i, 4]
     sa = pa[i, 5]
@@ -201,23 +183,23 @@ def pair_inter_bev(pa, i, pb, j, px, py, qx, qy):
     ty = ca * dy - sa * dx
     c = cb * ca + sb * sa
     s = sb * ca - cb * sa
-    return rect_inter_area(tx, ty, c, s, pa[i, 2], pa[i, 3], pb[j, 2], pb[j, 3], px, py, qx, qy)
+    return rect_inter_area(tx, ty, c, s, pa[i, 2], pa[i, 3], pb[j, 2], pb[j, 3], px, py)
 
 
 @njit(cache=True, inline="always")
-def pair_iou(pa, i, pb, j, use_z, px, py, qx, qy):
+def pair_iou(pa, i, pb, j, use_z, px, py):
     area_a = 4.0 * pa[i, 2] * pa[i, 3]
     area_b = 4.0 * pb[j, 2] * pb[j, 3]
     if use_z:
         hz = min(pa[i, 7], pb[j, 7]) - max(pa[i, 6], pb[j, 6])
         if hz <= 0.0:
             return 0.0
-        inter = pair_inter_bev(pa, i, pb, j, px, py, qx, qy) * hz
+        inter = pair_inter_bev(pa, i, pb, j, px, py) * hz
         va = area_a * (pa[i, 7] - pa[i, 6])
         vb = area_b * (pb[j, 7] - pb[j, 6])
         union = va + vb - inter
     else:
-        inter = pair_inter_bev(pa, i, pb, j, px, py, qx, qy)
+        inter = pair_inter_bev(pa, i, pb, j, px, py)
         union = area_a + area_b - inter
     if inter <= 0.0:
         return 0.0
@@ -241,28 +223,29 @@ def iou_matrix(a, b, out, use_z):
     pa = box_params(a)
     pb = box_params(b)
     order = np.argsort(pb[:, 8])
-    x0_sorted = pb[order, 8]
+    pb = pb[order]  # contiguous rows in sweep order
+    x0_sorted = pb[:, 8].copy()
     max_w = 0.0
     for j in range(m):
         w = pb[j, 9] - pb[j, 8]
         if w > max_w:
             max_w = w
     for i in prange(n):
-        px = np.empty(SCRATCH, dtype=np.float64)
-        py = np.empty(SCRATCH, dtype=np.float64)
-        qx = np.empty(SCRATCH, dtype=np.float64)
-        qy = np.empty(SCRATCH, dtype=np.float64)
-        lo = np.searchsorted(x0_sorted, pa[i, 8] - max_w)
+        px = np.empty((2, SCRATCH), dtype=np.float64)
+        py = np.empty((2, SCRATCH), dtype=np.float64)
+        ax0 = pa[i, 8]
+        ay0 = pa[i, 10]
+        ay1 = pa[i, 11]
+        lo = np.searchsorted(x0_sorted, ax0 - max_w)
         hi = np.searchsorted(x0_sorted, pa[i, 9], side="right")
         for k in range(lo, hi):
-            j = order[k]
-            if pb[j, 9] < pa[i, 8] or pb[j, 11] < pa[i, 10] or pb[j, 10] > pa[i, 11]:
+            if pb[k, 9] < ax0 or pb[k, 11] < ay0 or pb[k, 10] > ay1:
                 continue
-            if use_z and (pb[j, 7] <= pa[i, 6] or pb[j, 6] >= pa[i, 7]):
+            if use_z and (pb[k, 7] <= pa[i, 6] or pb[k, 6] >= pa[i, 7]):
                 continue
-            iou = pair_iou(pa, i, pb, j, use_z, px, py, qx, qy)
+            iou = pair_iou(pa, i, pb, k, use_z, px, py)
             if iou > 0.0:
-                out[i, j] = iou
+                out[i, order[k]] = iou
 
 
 @njit(cache=True)
@@ -274,17 +257,15 @@ def iou_matrix_serial(a, b, out, use_z):
         return
     pa = box_params(a)
     pb = box_params(b)
-    px = np.empty(SCRATCH, dtype=np.float64)
-    py = np.empty(SCRATCH, dtype=np.float64)
-    qx = np.empty(SCRATCH, dtype=np.float64)
-    qy = np.empty(SCRATCH, dtype=np.float64)
+    px = np.empty((2, SCRATCH), dtype=np.float64)
+    py = np.empty((2, SCRATCH), dtype=np.float64)
     for i in range(n):
         for j in range(m):
             if pb[j, 9] < pa[i, 8] or pb[j, 8] > pa[i, 9] or pb[j, 11] < pa[i, 10] or pb[j, 10] > pa[i, 11]:
                 continue
             if use_z and (pb[j, 7] <= pa[i, 6] or pb[j, 6] >= pa[i, 7]):
                 continue
-            iou = pair_iou(pa, i, pb, j, use_z, px, py, qx, qy)
+            iou = pair_iou(pa, i, pb, j, use_z, px, py)
             if iou > 0.0:
                 out[i, j] = iou
 
@@ -299,12 +280,10 @@ def iou_aligned(a, b, out, use_z):
     pb = box_params(b)
     n_chunks = min(n, 64)
     for chunk in prange(n_chunks):
-        px = np.empty(SCRATCH, dtype=np.float64)
-        py = np.empty(SCRATCH, dtype=np.float64)
-        qx = np.empty(SCRATCH, dtype=np.float64)
-        qy = np.empty(SCRATCH, dtype=np.float64)
+        px = np.empty((2, SCRATCH), dtype=np.float64)
+        py = np.empty((2, SCRATCH), dtype=np.float64)
         for i in range(chunk * n // n_chunks, (chunk + 1) * n // n_chunks):
-            out[i] = pair_iou(pa, i, pb, i, use_z, px, py, qx, qy)
+            out[i] = pair_iou(pa, i, pb, i, use_z, px, py)
 
 
 @njit(cache=True, parallel=True)
@@ -376,10 +355,8 @@ def nms_sorted(boxes, iou_threshold, max_keep):
     for i in range(n):
         gx[i] = min(int((p[i, 0] - x_min) / cell), nx - 1)
         gy[i] = min(int((p[i, 1] - y_min) / cell), ny - 1)
-    px = np.empty(SCRATCH, dtype=np.float64)
-    py = np.empty(SCRATCH, dtype=np.float64)
-    qx = np.empty(SCRATCH, dtype=np.float64)
-    qy = np.empty(SCRATCH, dtype=np.float64)
+    px = np.empty((2, SCRATCH), dtype=np.float64)
+    py = np.empty((2, SCRATCH), dtype=np.float64)
     thr = iou_threshold
     n_keep = 0
     for i in range(n):
@@ -407,7 +384,7 @@ def nms_sorted(boxes, iou_threshold, max_keep):
                         s = p[i, 5] * ca - p[i, 4] * sa
                         ub = rect_inter_upper_bound(tx, ty, c, s, p[k, 2], p[k, 3], p[i, 2], p[i, 3])
                         if ub * (1.0 + thr) * (1.0 + 1e-9) > thr * (area_k + area_i):
-                            if pair_iou(p, k, p, i, False, px, py, qx, qy) > thr:
+                            if pair_iou(p, k, p, i, False, px, py) > thr:
                                 suppressed = True
                                 break
                     k = nxt[k]

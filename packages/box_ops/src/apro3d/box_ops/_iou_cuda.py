@@ -31,7 +31,7 @@ def _kernels():
     inter_area = cuda.jit(device=True)(rect_inter_area.py_func)
 
     @cuda.jit(device=True)
-    def pair_iou(a, i, b, j, use_z, px, py, qx, qy):
+    def pair_iou(a, i, b, j, use_z, px, py):
         # The same float64 formulas as _iou_cpu.box_params / pair_iou.
         ax = f64(a[i, 0])
         ay = f64(a[i, 1])
@@ -72,7 +72,7 @@ def _kernels():
         ty = ca * dy - sa * dx
         c = cb * ca + sb * sa
         s = sb * ca - cb * sa
-        inter = inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py, qx, qy)
+        inter = inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py)
         if use_z:
             inter = inter * hz
             union = area_a * (az1 - az0) + area_b * (bz1 - bz0) - inter
@@ -89,21 +89,17 @@ def _kernels():
     def iou_matrix_kernel(a, b, out, use_z):
         i, j = cuda.grid(2)
         if i < a.shape[0] and j < b.shape[0]:
-            px = cuda.local.array(SCRATCH, f64)
-            py = cuda.local.array(SCRATCH, f64)
-            qx = cuda.local.array(SCRATCH, f64)
-            qy = cuda.local.array(SCRATCH, f64)
-            out[i, j] = pair_iou(a, i, b, j, use_z, px, py, qx, qy)
+            px = cuda.local.array((2, SCRATCH), f64)
+            py = cuda.local.array((2, SCRATCH), f64)
+            out[i, j] = pair_iou(a, i, b, j, use_z, px, py)
 
     @cuda.jit
     def iou_aligned_kernel(a, b, out, use_z):
         i = cuda.grid(1)
         if i < a.shape[0]:
-            px = cuda.local.array(SCRATCH, f64)
-            py = cuda.local.array(SCRATCH, f64)
-            qx = cuda.local.array(SCRATCH, f64)
-            qy = cuda.local.array(SCRATCH, f64)
-            out[i] = pair_iou(a, i, b, i, use_z, px, py, qx, qy)
+            px = cuda.local.array((2, SCRATCH), f64)
+            py = cuda.local.array((2, SCRATCH), f64)
+            out[i] = pair_iou(a, i, b, i, use_z, px, py)
 
     @cuda.jit
     def iou_2d_kernel(a, b, out):
@@ -134,15 +130,13 @@ def _kernels():
         cb = cuda.blockIdx.y
         if i >= n:
             return
-        px = cuda.local.array(SCRATCH, f64)
-        py = cuda.local.array(SCRATCH, f64)
-        qx = cuda.local.array(SCRATCH, f64)
-        qy = cuda.local.array(SCRATCH, f64)
+        px = cuda.local.array((2, SCRATCH), f64)
+        py = cuda.local.array((2, SCRATCH), f64)
         bits = numba.uint64(0)
         for jj in range(MASK_BLOCK):
             j = cb * MASK_BLOCK + jj
             if j > i and j < n:
-                if pair_iou(boxes, i, boxes, j, False, px, py, qx, qy) > thr:
+                if pair_iou(boxes, i, boxes, j, False, px, py) > thr:
                     bits |= numba.uint64(1) << numba.uint64(jj)
         mask[i, cb] = bits
 
