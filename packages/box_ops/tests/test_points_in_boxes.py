@@ -201,6 +201,10 @@ def test_input_errors_name_the_argument():
         points_in_boxes(pts, torch.from_numpy(boxes))
     with pytest.raises(ValueError, match="extra: expected a finite scalar or \\(3,\\)"):
         points_in_boxes(pts, boxes, extra=(1.0, 2.0))
+    with pytest.raises(ValueError, match="extra: expected a finite scalar"):
+        points_in_boxes(pts, boxes, extra="wide")
+    with pytest.raises(ValueError, match="extra: expected a finite scalar"):
+        points_in_boxes(pts, boxes, extra=float("inf"))
     with pytest.raises(ValueError, match="extra: a margin"):
         points_in_boxes_mask(pts, boxes, extra=-3.0)
 

@@ -45,7 +45,10 @@ def _check_inputs(points: Any, boxes: Any, extra: Any) -> np.ndarray:
     check_same_kind(points=points, boxes=boxes)
     if isinstance(extra, bool):
         raise ValueError("extra: expected a number or a (3,) sequence of numbers, got bool")
-    ext = np.asarray(extra.detach().cpu() if is_torch(extra) else extra, dtype=np.float64)
+    try:
+        ext = np.asarray(extra.detach().cpu() if is_torch(extra) else extra, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"extra: expected a finite scalar or (3,) per-axis margin, got {extra!r}") from None
     if ext.ndim == 0:
         ext = np.full(3, float(ext))
     if ext.shape != (3,) or not np.isfinite(ext).all():
