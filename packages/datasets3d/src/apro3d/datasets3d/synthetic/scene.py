@@ -14,7 +14,8 @@ parked trailers line the pavements. No two objects overlap (rotated footprints w
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -82,37 +83,41 @@ class Scene:
     ground: np.ndarray  # (3,) a, b, c of z = a x + b y + c
     ground_reflectivity: float
     sensor_height: float
-    _mesh_cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     def ground_height(self, x, y):
         a, b, c = self.ground
         return a * np.asarray(x) + b * np.asarray(y) + c
 
-    def meshes(self):
-        """trimesh meshes of the objects in the world frame (built once, then cached)."""
-        if "world" not in self._mesh_cache:
-            import trimesh
-
-            from apro3d.datasets3d.synthetic.meshes import build_mesh
-
-            out = []
-            for obj in self.objects:
-                x, y, z, dx, dy, dz, heading = (float(v) for v in obj.box)
-                m = build_mesh(obj.kind, (dx, dy, dz), np.random.default_rng(obj.mesh_seed))
-                t = trimesh.transformations.rotation_matrix(heading, [0, 0, 1])
-                t[:3, 3] = (x, y, z - dz / 2)
-                m.apply_transform(t)
-                out.append(m)
-            self._mesh_cache["world"] = out
-        return self._mesh_cache["world"]
+    def meshes(self) -> list:
+        """trimesh meshes of the objects in the world frame, ``meshes()[o]`` for ``objects[o]``."""
+        return self._world_meshes
 
     def triangles(self):
         """The ray caster's :class:`~apro3d.datasets3d.synthetic.lidar.TriangleScene`."""
-        if "triangles" not in self._mesh_cache:
-            from apro3d.datasets3d.synthetic.lidar import TriangleScene
+        return self._triangle_scene
 
-            self._mesh_cache["triangles"] = TriangleScene.from_meshes(self.meshes(), self.ground)
-        return self._mesh_cache["triangles"]
+    # built on first use; cached_property writes the instance __dict__, which a frozen dataclass allows
+    @cached_property
+    def _world_meshes(self) -> list:
+        import trimesh
+
+        from apro3d.datasets3d.synthetic.meshes import build_mesh
+
+        out = []
+        for obj in self.objects:
+            x, y, z, dx, dy, dz, heading = (float(v) for v in obj.box)
+            m = build_mesh(obj.kind, (dx, dy, dz), np.random.default_rng(obj.mesh_seed))
+            t = trimesh.transformations.rotation_matrix(heading, [0, 0, 1])
+            t[:3, 3] = (x, y, z - dz / 2)
+            m.apply_transform(t)
+            out.append(m)
+        return out
+
+    @cached_property
+    def _triangle_scene(self):
+        from apro3d.datasets3d.synthetic.lidar import TriangleScene
+
+        return TriangleScene.from_meshes(self._world_meshes, self.ground)
 
     def default_sensor_pose(self) -> np.ndarray:
         """(4, 4) world ← sensor: at the origin, ``sensor_height`` above the ground, level, facing +x."""
@@ -159,7 +164,8 @@ class _Placer:
         # the ego vehicle: nothing may stand where the sensor's own car is
         self.footprints.append(_footprint(np.array([0.0, 0.0, 0.0, 4.8, 2.0, 1.5, 0.0])))
 
-    def try_add(self, x, y, size, heading, kind, rng) -> np.ndarray | None:
+    def try_add(self, x, y, size, heading) -> np.ndarray | None:
+        """The box at ``(x, y)`` resting on the ground, or None where it would overlap another."""
         dx, dy, dz = size
         fp = _footprint(np.array([x, y, 0.0, dx, dy, dz, heading]))
         if any(_overlap(fp, other, self.margin) for other in self.footprints):
@@ -197,10 +203,7 @@ def sample_scene(rng: np.random.Generator, config: SceneConfig | None = None) ->
     def add(kind: str, sampler) -> None:
         for _ in range(cfg.placement_tries):
             x, y, heading = sampler()
-            size = _size(kind, rng) if kind in _SIZES else None
-            if size is None:
-                raise AssertionError(kind)
-            box = placer.try_add(x, y, size, _wrap(heading), kind, rng)
+            box = placer.try_add(x, y, _size(kind, rng), _wrap(heading))
             if box is not None:
                 objects.append(SceneObject(kind, box, float(rng.uniform(*_ALBEDO[kind])),
                                            int(rng.integers(2**31))))
@@ -261,7 +264,7 @@ def sample_scene(rng: np.random.Generator, config: SceneConfig | None = None) ->
 
     # clutter: free-size objects, placed with the same collision check
     def add_clutter(kind: str, size, x, y, heading) -> None:
-        box = placer.try_add(x, y, size, _wrap(heading), kind, rng)
+        box = placer.try_add(x, y, size, _wrap(heading))
         if box is not None:
             objects.append(SceneObject(kind, box, float(rng.uniform(*_ALBEDO[kind])),
                                        int(rng.integers(2**31))))
