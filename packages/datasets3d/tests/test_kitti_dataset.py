@@ -11,7 +11,7 @@ import pytest
 
 from apro3d.box_ops import points_in_boxes_mask
 from apro3d.datasets3d.kitti import Calibration, KittiDataset
-from apro3d.datasets3d.kitti.dataset import kitti_difficulty, read_png_shape, read_velodyne
+from apro3d.datasets3d.kitti.dataset import kitti_difficulty, read_png_shape, read_road_plane, read_velodyne
 
 ALL = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc")
 
@@ -181,6 +181,20 @@ def test_corrupt_files_name_file_and_line(kitti_samples, tmp_path):
     calib.write_text("\n".join(x for x in calib.read_text().splitlines() if not x.startswith("Tr_velo")))
     with pytest.raises(ValueError, match=r"000003\.txt: missing Tr_velo_to_cam"):
         ds.read_frame("000003")
+
+
+def test_road_plane(kitti_samples, tmp_path):
+    root = _copy_frame(kitti_samples, tmp_path)
+    shapes = {"000003": (375, 1242)}
+    assert "road_plane" not in KittiDataset(root, image_shapes=shapes).read_frame("000003").meta
+    (root / "training/planes").mkdir()
+    plane = root / "training/planes/000003.txt"
+    plane.write_text("# Plane\nWidth 4\nHeight 1\n-7.051e-03 -9.997e-01 -2.076e-02 1.680e+00\n")
+    f = KittiDataset(root, image_shapes=shapes).read_frame("000003")
+    np.testing.assert_allclose(f.meta["road_plane"], [-7.051e-03, -9.997e-01, -2.076e-02, 1.680])
+    plane.write_text("# Plane\nWidth 4\nHeight 1\n-7.051e-03 -9.997e-01 1.680e+00\n")
+    with pytest.raises(ValueError, match=r"000003\.txt, line 4: expected 4"):
+        read_road_plane(plane)
 
 
 def test_argument_errors(kitti_samples, tmp_path):

@@ -36,7 +36,7 @@ def synthetic_root(tmp_path_factory):
 
 def test_layout(synthetic_root):
     r = synthetic_root
-    for sub in ("velodyne", "label_2", "calib"):
+    for sub in ("velodyne", "label_2", "calib", "planes"):
         assert sorted(p.stem for p in (r / "training" / sub).iterdir()) == [f"{i:06d}" for i in range(4)]
     assert (r / "ImageSets" / "train.txt").read_text().split() == ["000000", "000001", "000002"]
     assert (r / "ImageSets" / "val.txt").read_text().split() == ["000003"]
@@ -74,6 +74,20 @@ def test_reads_back_with_the_kitti_reader(synthetic_root):
         n_boxes += f.num_boxes
         assert set(f.names) <= {"Car", "Pedestrian", "Cyclist", "Misc"}
     assert n_boxes >= 10
+
+
+def test_road_plane_file_holds_the_ground(synthetic_root):
+    ds = KittiDataset(synthetic_root, split="val")
+    f = ds.read_frame("000003")
+    plane = f.meta["road_plane"]
+    assert plane[1] < 0 and np.linalg.norm(plane[:3]) == pytest.approx(1.0, abs=1e-6)
+    g = generate_frame(3, 3, lidar_config=COARSE)
+    np.testing.assert_array_equal(g.points, f.points)
+    ground = f.calib.lidar_to_rect(g.points[g.hit_id == -1].astype(np.float64))
+    residual = ground @ plane[:3] + plane[3]
+    assert len(ground) > 1000 and np.percentile(np.abs(residual), 99) < 0.05  # range noise only
+    objects = f.calib.lidar_to_rect(g.points[g.hit_id >= 0].astype(np.float64))
+    assert np.median(np.abs(objects @ plane[:3] + plane[3])) > 0.3
 
 
 def test_labels_agree_with_the_generator():

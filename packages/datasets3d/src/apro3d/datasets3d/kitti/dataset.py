@@ -4,6 +4,7 @@ Layout (``root``)::
 
     ImageSets/{train,val,test,...}.txt     one frame id per line
     training/ velodyne/*.bin  label_2/*.txt  calib/*.txt  [image_2/*.png]  [planes/*.txt]
+                                                   (a plane goes to frame.meta["road_plane"])
     testing/  velodyne/*.bin                 calib/*.txt  [image_2/*.png]
 
 The split ``"test"`` reads ``testing/``; every other split reads ``training/``. Labels are converted
@@ -31,7 +32,8 @@ from apro3d.datasets3d.frame import Frame
 from apro3d.datasets3d.kitti.calibration import Calibration
 from apro3d.datasets3d.kitti.labels import KittiLabels, read_label_file
 
-__all__ = ["KittiDataset", "kitti_difficulty", "read_velodyne", "read_png_shape", "DEFAULT_IMAGE_SHAPE"]
+__all__ = ["KittiDataset", "kitti_difficulty", "read_velodyne", "read_png_shape", "read_road_plane",
+           "DEFAULT_IMAGE_SHAPE"]
 
 DEFAULT_IMAGE_SHAPE = (375, 1242)  # (height, width) of most KITTI image_2 frames
 DEFAULT_CLASSES = ("Car", "Pedestrian", "Cyclist")
@@ -76,6 +78,28 @@ def read_velodyne(path: str | os.PathLike) -> np.ndarray:
                          f"(a multiple of 16 bytes), got {len(data)} bytes (truncated or corrupt file; "
                          f"{len(data) % 16} stray bytes after point {len(data) // 16})")
     return np.frombuffer(data, dtype="<f4").reshape(-1, 4).astype(np.float32)
+
+
+def read_road_plane(path: str | os.PathLike) -> np.ndarray:
+    """(4,) float64 ``(a, b, c, d)`` of a KITTI ``planes/*.txt`` road plane ``a x + b y + c z + d = 0``
+    in the rectified camera frame (the file's last non-comment line; ``Width``/``Height`` lines skipped)."""
+    path = Path(path)
+    values = None
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        tokens = line.split()
+        if not tokens or tokens[0].startswith("#") or tokens[0] in ("Width", "Height"):
+            continue
+        try:
+            numbers = np.array([float(t) for t in tokens])
+        except ValueError:
+            raise ValueError(f"{path}, line {lineno}: expected 4 numbers (a b c d), got {line!r}") from None
+        if numbers.shape != (4,) or not np.isfinite(numbers).all() or not np.any(numbers[:3]):
+            raise ValueError(f"{path}, line {lineno}: expected 4 finite numbers (a b c d) with a non-zero "
+                             f"normal, got {line!r}")
+        values = numbers
+    if values is None:
+        raise ValueError(f"{path}: expected a road plane line 'a b c d', found none")
+    return values
 
 
 def read_png_shape(path: str | os.PathLike) -> tuple[int, int]:
@@ -233,7 +257,8 @@ class KittiDataset:
     def read_frame(self, frame_id: str) -> Frame:
         """The frame as stored: all points, every labelled object but DontCare (LiDAR boxes, official
         difficulty, the label fields in ``annotations``), DontCare 2D boxes in
-        ``meta["dontcare_bbox"]`` (D, 4). No augmentation, no crop."""
+        ``meta["dontcare_bbox"]`` (D, 4), the road plane (rect frame) in ``meta["road_plane"]`` where
+        ``planes/`` has one. No augmentation, no crop."""
         frame_id = str(frame_id)
         points = read_velodyne(self.folder / self.velodyne / f"{frame_id}.bin")
         calib = Calibration.from_file(self.folder / "calib" / f"{frame_id}.txt")
@@ -258,8 +283,15 @@ class KittiDataset:
             frame_id=frame_id, points=points, boxes=boxes, names=labels.type,
             difficulty=kitti_difficulty(labels.bbox, labels.occluded, labels.truncated),
             calib=calib, image_shape=self.image_shape(frame_id), annotations=annotations,
-            meta={"dontcare_bbox": dont_care.bbox.astype(np.float32), "label_file": str(label_file)},
+            meta=self._meta(frame_id, dont_care, label_file),
         )
+
+    def _meta(self, frame_id: str, dont_care: KittiLabels, label_file: Path) -> dict:
+        meta = {"dontcare_bbox": dont_care.bbox.astype(np.float32), "label_file": str(label_file)}
+        plane_file = self.folder / "planes" / f"{frame_id}.txt"
+        if plane_file.is_file():
+            meta["road_plane"] = read_road_plane(plane_file)
+        return meta
 
     @staticmethod
     def _lidar_boxes(labels: KittiLabels, calib: Calibration, label_file: Path) -> np.ndarray:

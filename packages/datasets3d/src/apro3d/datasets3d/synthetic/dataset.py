@@ -7,6 +7,7 @@ labels what it sees; ``generate_dataset`` writes the KITTI layout::
     OUT/training/velodyne/000000.bin   float32 x, y, z, intensity
     OUT/training/label_2/000000.txt    KITTI labels (camera frame, 2 decimals, DontCare last)
     OUT/training/calib/000000.txt      a KITTI-like synthetic calibration
+    OUT/training/planes/000000.txt     the ground plane (rect camera frame, KITTI's planes format)
     OUT/ImageSets/{train,val,trainval}.txt
     OUT/image_shapes.json              image size per frame (there are no images)
     OUT/synthetic.json                 seed and generator settings
@@ -89,6 +90,22 @@ def render_scene(scene: Scene, rng: np.random.Generator, lidar_config: LidarConf
     return SyntheticFrame(points, hit_id, scene, pose, calib, labels)
 
 
+def road_plane_rect(frame: SyntheticFrame) -> np.ndarray:
+    """(4,) ``(a, b, c, d)``: the scene's ground as KITTI writes road planes, ``a x + b y + c z + d = 0``
+    in the rectified camera frame, the normal pointing up (towards -y), as in KITTI's files."""
+    ga, gb, gc = frame.scene.ground
+    inv = np.linalg.inv(frame.sensor_pose)
+    # the world plane n·p + e = 0 with n = (-a, -b, 1), e = -c, carried into LiDAR then rect coordinates
+    n_world, e = np.array([-ga, -gb, 1.0]), -gc
+    n_lidar = inv[:3, :3] @ n_world
+    e_lidar = e - n_lidar @ inv[:3, 3]
+    m = frame.calib.lidar_to_rect_matrix
+    n_rect = np.linalg.inv(m[:3, :3]).T @ n_lidar  # normals map by the inverse transpose
+    e_rect = e_lidar - n_rect @ m[:3, 3]
+    plane = np.r_[n_rect, e_rect] / np.linalg.norm(n_rect)
+    return plane if plane[1] < 0 else -plane
+
+
 def _check_count(value, name: str, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
@@ -111,7 +128,7 @@ def generate_dataset(out: str | os.PathLike, frames: int, seed: int = 0, val_fra
     out = Path(out)
     if (out / "training").exists() and not overwrite:
         raise ValueError(f"out: {out / 'training'} already exists (pass overwrite=True to replace it)")
-    dirs = {k: out / "training" / k for k in ("velodyne", "label_2", "calib")}
+    dirs = {k: out / "training" / k for k in ("velodyne", "label_2", "calib", "planes")}
     for d in (*dirs.values(), out / "ImageSets"):
         d.mkdir(parents=True, exist_ok=True)
     lidar = lidar_config or LidarConfig.hdl64e()
@@ -125,6 +142,9 @@ def generate_dataset(out: str | os.PathLike, frames: int, seed: int = 0, val_fra
         lines = format_label_lines(f.labels.labels)
         write_text_atomic(dirs["label_2"] / f"{frame_id}.txt", "".join(line + "\n" for line in lines))
         f.calib.write(dirs["calib"] / f"{frame_id}.txt")
+        a, b, c, d = road_plane_rect(f)
+        write_text_atomic(dirs["planes"] / f"{frame_id}.txt",
+                          f"# Plane\nWidth 4\nHeight 1\n{a:.6e} {b:.6e} {c:.6e} {d:.6e}\n")
         shapes[f"training/{frame_id}"] = {"source": "synthetic camera 2",
                                           "width_height": [IMAGE_SHAPE[1], IMAGE_SHAPE[0]]}
     n_train = frames - val_frames
