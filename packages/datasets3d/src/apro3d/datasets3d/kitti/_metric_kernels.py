@@ -220,6 +220,18 @@ def second_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt,
         b0 = di_off[f]
         nb = di_off[f + 1] - b0
         assigned = np.zeros(nb, dtype=np.bool_)
+        # Candidates of each GT (overlap above the minimum), in detection order: most pairs of a
+        # frame do not overlap at all, and the threshold loop below only needs these.
+        cand_off = np.zeros(na + 1, dtype=np.int64)
+        cand = np.empty(na * nb, dtype=np.int64)
+        m = 0
+        for a in range(na):
+            i = gi[a0 + a]
+            for b in range(nb):
+                if ov[blk[f] + di[b0 + b] * ng + i] > min_overlap:
+                    cand[m] = b
+                    m += 1
+            cand_off[a + 1] = m
         prev_above = -1
         for t in range(n_t):
             thresh = thresholds[t]
@@ -230,8 +242,8 @@ def second_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt,
             # thresholds decrease, so the detections above them form growing nested sets: the same
             # count means the same set and the same statistics
             if above == prev_above:
-                for c in range(4):
-                    stats[f, t, c] = stats[f, t - 1, c]
+                for q in range(4):
+                    stats[f, t, q] = stats[f, t - 1, q]
                 continue
             prev_above = above
             assigned[:] = False
@@ -243,15 +255,14 @@ def second_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt,
                 det = -1
                 max_overlap = 0.0
                 took_ignored = False
-                for b in range(nb):
+                for c in range(cand_off[a], cand_off[a + 1]):
+                    b = cand[c]
                     if assigned[b]:
                         continue
                     j = di[b0 + b]
                     if scores[d0 + j] < thresh:
                         continue
                     o = ov[blk[f] + j * ng + i]
-                    if not o > min_overlap:
-                        continue
                     flag = ign_dt[d0 + j]
                     if flag == 0 and (o > max_overlap or took_ignored):
                         max_overlap = o

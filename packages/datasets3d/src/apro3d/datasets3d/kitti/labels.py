@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from itertools import chain
 from os import PathLike
 from pathlib import Path
 
@@ -197,7 +198,7 @@ def _parse_uniform(lines: Sequence[str], require_score: bool) -> KittiLabels | N
     if any(len(t) != n for t in rows):
         return None
     try:
-        nums = np.array([t[1:] for t in rows], dtype=np.float64)
+        nums = np.array(list(map(float, chain.from_iterable(t[1:] for t in rows)))).reshape(len(rows), n - 1)
     except ValueError:
         return None
     if not np.isfinite(nums).all() or (nums[:, 1] != np.floor(nums[:, 1])).any():
