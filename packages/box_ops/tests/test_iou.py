@@ -487,3 +487,11 @@ def test_cuda_tensors_match_cpu(dtype):
     out2d = iou_2d(img.cuda(), img.cuda())
     assert out2d.is_cuda
     np.testing.assert_allclose(out2d.cpu().numpy(), iou_2d(img, img).numpy(), rtol=0, atol=tol)
+
+
+def test_tensors_requiring_grad_are_accepted():
+    rng = np.random.default_rng(11)
+    a = rng_scene(rng, 6)
+    ta = torch.tensor(a, requires_grad=True)
+    np.testing.assert_array_equal(iou_bev(ta, ta).numpy(), iou_bev(a, a))
+    np.testing.assert_array_equal(iou_3d_aligned(ta, ta).numpy(), np.ones(6))

@@ -280,3 +280,17 @@ def test_nms_cuda_matches_cpu(dtype):
     assert out.is_cuda
     ref = multiclass_nms(boxes, scores, labels, [0.5, 0.6, 0.7], post_max_size=50)
     np.testing.assert_array_equal(out.cpu().numpy(), ref.numpy())
+
+
+def test_tensors_requiring_grad_are_accepted():
+    rng = np.random.default_rng(4)
+    boxes = scene(rng, 40)
+    scores = rng.uniform(size=40)
+    labels = rng.integers(0, 2, 40)
+    tb = torch.tensor(boxes, requires_grad=True)
+    ts = torch.tensor(scores, requires_grad=True)
+    np.testing.assert_array_equal(nms_bev(tb, ts, 0.3).numpy(), nms_bev(boxes, scores, 0.3))
+    np.testing.assert_array_equal(
+        multiclass_nms(tb, ts, torch.from_numpy(labels), 0.3, score_threshold=0.2).numpy(),
+        multiclass_nms(boxes, scores, labels, 0.3, score_threshold=0.2),
+    )

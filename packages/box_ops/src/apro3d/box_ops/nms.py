@@ -140,7 +140,7 @@ def multiclass_nms(
         integer = np.issubdtype(labels.dtype, np.integer)
     if not integer:
         raise ValueError(f"labels: expected an integer dtype, got {describe(labels)}")
-    labels_np = labels.cpu().numpy() if torch_in else np.asarray(labels)
+    labels_np = labels.detach().cpu().numpy() if torch_in else np.asarray(labels)
     if n and labels_np.min() < 0:
         raise ValueError(f"labels: expected non-negative class ids, got {int(labels_np.min())}")
     if isinstance(iou_threshold, (bool, int, float, np.integer, np.floating)):
@@ -163,12 +163,12 @@ def multiclass_nms(
     _check_size(pre_max_size, "pre_max_size")
     _check_size(post_max_size, "post_max_size")
 
+    candidate = np.ones(n, dtype=bool)
+    if score_threshold is not None:
+        candidate = (scores.detach().cpu().numpy() if torch_in else scores) >= score_threshold
     pieces = []
     for cls in np.unique(labels_np):
-        member = labels_np == cls
-        if score_threshold is not None:
-            member &= (scores.cpu().numpy() if torch_in else scores) >= score_threshold
-        idx = np.nonzero(member)[0]
+        idx = np.nonzero((labels_np == cls) & candidate)[0]
         if idx.size == 0:
             continue
         thr = thr_all if per_class is None else per_class[int(cls)]
