@@ -495,3 +495,14 @@ def test_tensors_requiring_grad_are_accepted():
     ta = torch.tensor(a, requires_grad=True)
     np.testing.assert_array_equal(iou_bev(ta, ta).numpy(), iou_bev(a, a))
     np.testing.assert_array_equal(iou_3d_aligned(ta, ta).numpy(), np.ones(6))
+
+
+@pytest.mark.needs_cuda
+def test_cuda_empty_inputs():
+    e = torch.zeros((0, 7), device="cuda")
+    three = torch.from_numpy(rng_scene(np.random.default_rng(12), 3)).float().cuda()
+    assert iou_bev(e, three).shape == (0, 3) and iou_bev(e, three).is_cuda
+    assert iou_3d(three, e).shape == (3, 0)
+    assert iou_bev_aligned(e, e).shape == (0,)
+    assert iou_2d(torch.zeros((0, 4), device="cuda"), torch.zeros((2, 4), device="cuda") + torch.tensor(
+        [0.0, 0, 1, 1], device="cuda")).shape == (0, 2)

@@ -294,3 +294,12 @@ def test_tensors_requiring_grad_are_accepted():
         multiclass_nms(tb, ts, torch.from_numpy(labels), 0.3, score_threshold=0.2).numpy(),
         multiclass_nms(boxes, scores, labels, 0.3, score_threshold=0.2),
     )
+
+
+@pytest.mark.needs_cuda
+def test_nms_cuda_empty_and_post_zero():
+    e = torch.zeros((0, 7), device="cuda")
+    out = nms_bev(e, torch.zeros(0, device="cuda"), 0.5)
+    assert out.shape == (0,) and out.is_cuda and out.dtype == torch.int64
+    b = torch.tensor([[0, 0, 0, 1, 1, 1, 0.0]], device="cuda")
+    assert nms_bev(b, torch.ones(1, device="cuda"), 0.5, post_max_size=0).shape == (0,)

@@ -78,8 +78,9 @@ def _pairwise(a: Any, b: Any, use_z: bool) -> Any:
         from . import _iou_cuda
 
         out = torch.zeros((n, m), dtype=_torch_dtype(dtype), device=a.device)
-        a_in, b_in = _cuda_input(a, dtype), _cuda_input(b, dtype)
-        _iou_cuda.launch_torch(_iou_cuda.iou_matrix, a_in, b_in, out, use_z)
+        if n and m:  # an empty tensor has no device pointer to hand over
+            a_in, b_in = _cuda_input(a, dtype), _cuda_input(b, dtype)
+            _iou_cuda.launch_torch(_iou_cuda.iou_matrix, a_in, b_in, out, use_z)
         return out
     from . import _iou_cpu
 
@@ -99,8 +100,9 @@ def _aligned(a: Any, b: Any, use_z: bool) -> Any:
         from . import _iou_cuda
 
         out = torch.zeros((n,), dtype=_torch_dtype(dtype), device=a.device)
-        a_in, b_in = _cuda_input(a, dtype), _cuda_input(b, dtype)
-        _iou_cuda.launch_torch(_iou_cuda.iou_aligned, a_in, b_in, out, use_z)
+        if n:
+            a_in, b_in = _cuda_input(a, dtype), _cuda_input(b, dtype)
+            _iou_cuda.launch_torch(_iou_cuda.iou_aligned, a_in, b_in, out, use_z)
         return out
     from . import _iou_cpu
 
@@ -167,7 +169,8 @@ def iou_2d(a: Any, b: Any) -> Any:
         from . import _iou_cuda
 
         out = torch.zeros((n, m), dtype=_torch_dtype(dtype), device=a.device)
-        _iou_cuda.launch_torch(_iou_cuda.iou_2d, _cuda_input(a, dtype), _cuda_input(b, dtype), out)
+        if n and m:
+            _iou_cuda.launch_torch(_iou_cuda.iou_2d, _cuda_input(a, dtype), _cuda_input(b, dtype), out)
         return out
     from . import _iou_cpu
 
