@@ -26,26 +26,46 @@ STRIDES = {"x_conv1": 1, "x_conv3": 4, "x_conv4": 8}
 
 
 def scene(batch: int, n_props: int, g: torch.Generator):
-    centres = torch.rand(batch, 30, 3, generator=g) * torch.tensor([60.0, 60.0, 0.5]) + torch.tensor([2.0, -30.0, -1.5])
-    gt_boxes = torch.cat([centres, torch.tensor([3.9, 1.6, 1.56]).expand(batch, 30, 3),
-                          (torch.rand(batch, 30, 1, generator=g) - 0.5) * 2 * math.pi], -1)
+    centres = torch.rand(batch, 30, 3, generator=g) * torch.tensor([60.0, 60.0, 0.5]) + torch.tensor(
+        [2.0, -30.0, -1.5]
+    )
+    gt_boxes = torch.cat(
+        [
+            centres,
+            torch.tensor([3.9, 1.6, 1.56]).expand(batch, 30, 3),
+            (torch.rand(batch, 30, 1, generator=g) - 0.5) * 2 * math.pi,
+        ],
+        -1,
+    )
     feats = {}
     for name, n in N_POINTS.items():
         xyz, bi = [], []
         for b in range(batch):
-            obj = centres[b][torch.randint(0, 30, (n // 2,), generator=g)] + torch.randn(n // 2, 3, generator=g) * 1.0
-            bg = torch.rand(n - n // 2, 3, generator=g) * torch.tensor([70.0, 80.0, 4.0]) + torch.tensor([0.0, -40.0, -3.0])
+            obj = (
+                centres[b][torch.randint(0, 30, (n // 2,), generator=g)]
+                + torch.randn(n // 2, 3, generator=g) * 1.0
+            )
+            bg = torch.rand(n - n // 2, 3, generator=g) * torch.tensor([70.0, 80.0, 4.0]) + torch.tensor(
+                [0.0, -40.0, -3.0]
+            )
             xyz.append(torch.cat([obj, bg]))
             bi.append(torch.full((n,), b, dtype=torch.int64))
         xyz = torch.cat(xyz)
-        feats[name] = PointFeatures(xyz, torch.randn(xyz.shape[0], CHANNELS[name], generator=g), torch.cat(bi),
-                                    STRIDES[name])
+        feats[name] = PointFeatures(
+            xyz, torch.randn(xyz.shape[0], CHANNELS[name], generator=g), torch.cat(bi), STRIDES[name]
+        )
     pick = torch.randint(0, 30, (batch, n_props), generator=g)
     boxes = torch.gather(gt_boxes, 1, pick.unsqueeze(-1).expand(-1, -1, 7)).clone()
     boxes[..., :3] += torch.randn(batch, n_props, 3, generator=g) * 0.4
-    props = Proposals(boxes, torch.rand(batch, n_props, generator=g), torch.zeros(batch, n_props, dtype=torch.int64),
-                      torch.ones(batch, n_props, dtype=torch.bool))
-    gt = GroundTruth(gt_boxes, torch.zeros(batch, 30, dtype=torch.int64), torch.ones(batch, 30, dtype=torch.bool))
+    props = Proposals(
+        boxes,
+        torch.rand(batch, n_props, generator=g),
+        torch.zeros(batch, n_props, dtype=torch.int64),
+        torch.ones(batch, n_props, dtype=torch.bool),
+    )
+    gt = GroundTruth(
+        gt_boxes, torch.zeros(batch, 30, dtype=torch.int64), torch.ones(batch, 30, dtype=torch.bool)
+    )
     return RPNOutput(props, feats), gt
 
 
@@ -107,9 +127,13 @@ def main():
     g = torch.Generator().manual_seed(0)
     test_out, _ = scene(1, 100, g)
     train_out, train_gt = scene(2, 512, g)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, median of {args.repeats} runs (ms)\n")
-    print("| attention | position encoding | params | test pool | test attention | test heads | test total "
-          "(100 ROIs) | train step fwd+bwd (2x128 ROIs) | train saved activations (MiB) |")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, median of {args.repeats} runs (ms)\n"
+    )
+    print(
+        "| attention | position encoding | params | test pool | test attention | test heads | test total "
+        "(100 ROIs) | train step fwd+bwd (2x128 ROIs) | train saved activations (MiB) |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for attention in ("vector", "multihead"):
         for pe in ("none", "center", "center_and_vertices", "vertices"):
@@ -118,8 +142,11 @@ def main():
             n_params = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("auxiliary."))
             t = bench_test(model, test_out, args.repeats)
             train_ms, mem = bench_train(model, train_out, train_gt, args.repeats)
-            print(f"| {attention} | {pe} | {n_params:,} | {t['pool']:.1f} | {t['attention']:.1f} | {t['heads']:.2f} "
-                  f"| {t['total']:.1f} | {train_ms:.0f} | {mem:.0f} |", flush=True)
+            print(
+                f"| {attention} | {pe} | {n_params:,} | {t['pool']:.1f} | {t['attention']:.1f} "
+                f"| {t['heads']:.2f} | {t['total']:.1f} | {train_ms:.0f} | {mem:.0f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -33,23 +33,38 @@ class TinyRPN(nn.Module):
             boxes[b, :, 0:3] = centre
             boxes[b, :, 3:6] = 2.0
             boxes[b, 1, 0] += 0.3
-        props = Proposals(boxes, torch.full((batch_size, 2), 0.9), torch.zeros(batch_size, 2, dtype=torch.int64),
-                          torch.ones(batch_size, 2, dtype=torch.bool))
+        props = Proposals(
+            boxes,
+            torch.full((batch_size, 2), 0.9),
+            torch.zeros(batch_size, 2, dtype=torch.int64),
+            torch.ones(batch_size, 2, dtype=torch.bool),
+        )
         losses = {"dummy": feats.pow(2).mean()} if gt is not None else {}
         return RPNOutput(props, {"f": PointFeatures(xyz, feats, bi, stride=1)}, losses)
 
 
 def _refiner(channels=4):
-    cfg = RoiFeatureEncoderConfig(num_classes=1, sources=(PoolSource("f", channels, 8),), attention_dim=8,
-                                  hidden_dim=16, repetitions=1, shared_fc=(16,), cls_fc=(16,), reg_fc=(16,),
-                                  targets=RoiTargetConfig(rois_per_frame=8), auxiliary=None)
+    cfg = RoiFeatureEncoderConfig(
+        num_classes=1,
+        sources=(PoolSource("f", channels, 8),),
+        attention_dim=8,
+        hidden_dim=16,
+        repetitions=1,
+        shared_fc=(16,),
+        cls_fc=(16,),
+        reg_fc=(16,),
+        targets=RoiTargetConfig(rois_per_frame=8),
+        auxiliary=None,
+    )
     return RoiFeatureEncoder(cfg)
 
 
 def _points():
     g = torch.Generator().manual_seed(0)
-    pts = [torch.cat([torch.full((60, 1), float(b)), torch.randn(60, 3, generator=g) * 0.5 + 5.0 * b], 1)
-           for b in range(2)]
+    pts = [
+        torch.cat([torch.full((60, 1), float(b)), torch.randn(60, 3, generator=g) * 0.5 + 5.0 * b], 1)
+        for b in range(2)
+    ]
     return torch.cat(pts)
 
 
@@ -63,8 +78,11 @@ def test_mismatched_features_fail_at_construction():
 def test_end_to_end_losses_and_predict():
     torch.manual_seed(0)
     det = TwoStageDetector(TinyRPN(), _refiner())
-    gt = GroundTruth(torch.tensor([[[0.0, 0.0, 0.0, 1.5, 1.5, 1.5, 0.0]], [[5.0, 5.0, 5.0, 1.5, 1.5, 1.5, 0.0]]]),
-                     torch.zeros(2, 1, dtype=torch.int64), torch.ones(2, 1, dtype=torch.bool))
+    gt = GroundTruth(
+        torch.tensor([[[0.0, 0.0, 0.0, 1.5, 1.5, 1.5, 0.0]], [[5.0, 5.0, 5.0, 1.5, 1.5, 1.5, 0.0]]]),
+        torch.zeros(2, 1, dtype=torch.int64),
+        torch.ones(2, 1, dtype=torch.bool),
+    )
     det.train()
     out = det(_points(), 2, gt)
     assert "rpn.dummy" in out.losses and "refiner.refine_cls" in out.losses

@@ -26,8 +26,13 @@ def naive_vector_attention(att: VectorAttention, roi, pts, zeta):
     Wq, Wk, Wv = att.query.weight.tolist(), att.key.weight.tolist(), att.value.weight.tolist()
     l1, bn, _, l2 = att.weight_mlp
     W1, W2 = l1.weight.tolist(), l2.weight.tolist()
-    mean, var, gam, bet, eps = bn.running_mean.tolist(), bn.running_var.tolist(), bn.weight.tolist(), \
-        bn.bias.tolist(), bn.eps
+    mean, var, gam, bet, eps = (
+        bn.running_mean.tolist(),
+        bn.running_var.tolist(),
+        bn.weight.tolist(),
+        bn.bias.tolist(),
+        bn.eps,
+    )
     R, M, d = pts.shape
     h = len(W1)
     out = np.zeros((R, d))
@@ -86,8 +91,11 @@ def test_vector_attention_equals_naive_loop():
     np.testing.assert_allclose(got, naive_vector_attention(att, roi, pts, zeta), rtol=1e-10, atol=1e-12)
     # zeta = None means ζ = 0
     with torch.no_grad():
-        np.testing.assert_allclose(att(roi, pts, None).numpy(),
-                                   naive_vector_attention(att, roi, pts, torch.zeros_like(zeta)), rtol=1e-10)
+        np.testing.assert_allclose(
+            att(roi, pts, None).numpy(),
+            naive_vector_attention(att, roi, pts, torch.zeros_like(zeta)),
+            rtol=1e-10,
+        )
 
 
 def test_multihead_attention_equals_naive_loop():
@@ -98,7 +106,9 @@ def test_multihead_attention_equals_naive_loop():
     pts = torch.randn(2, 7, 8, generator=g, dtype=torch.float64)
     zeta = torch.randn(2, 7, 8, generator=g, dtype=torch.float64)
     with torch.no_grad():
-        np.testing.assert_allclose(att(roi, pts, zeta).numpy(), naive_multihead(att, roi, pts, zeta), rtol=1e-10)
+        np.testing.assert_allclose(
+            att(roi, pts, zeta).numpy(), naive_multihead(att, roi, pts, zeta), rtol=1e-10
+        )
     with pytest.raises(ValueError, match="heads"):
         MultiHeadAttention(8, 3)
 

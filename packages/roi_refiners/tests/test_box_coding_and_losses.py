@@ -13,8 +13,15 @@ from apro3d.roi_refiners.box_coding import canonical_boxes, decode_residuals, en
 from apro3d.roi_refiners.losses import RefinementLoss, RefinementLossConfig, corner_loss, smooth_l1
 from apro3d.roi_refiners.target_sampler import RoiTargets
 
-box = st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(-3, 3), st.floats(0.2, 6), st.floats(0.2, 4),
-                st.floats(0.2, 3), st.floats(-7, 7))
+box = st.tuples(
+    st.floats(-50, 50),
+    st.floats(-50, 50),
+    st.floats(-3, 3),
+    st.floats(0.2, 6),
+    st.floats(0.2, 4),
+    st.floats(0.2, 3),
+    st.floats(-7, 7),
+)
 
 
 def test_canonical_boxes_by_hand():
@@ -76,9 +83,16 @@ def test_corner_loss_zero_for_same_and_reversed_box():
 def _targets(rois, gt, iou, valid):
     from apro3d.roi_refiners.target_sampler import normalised_iou
 
-    return RoiTargets(rois=rois, labels=torch.zeros(valid.shape, dtype=torch.int64), valid=valid,
-                      scores=torch.ones(valid.shape), iou=iou, gt_boxes=gt,
-                      cls_target=normalised_iou(iou, 0.25, 0.75) * valid, reg_mask=(iou > 0.55) & valid)
+    return RoiTargets(
+        rois=rois,
+        labels=torch.zeros(valid.shape, dtype=torch.int64),
+        valid=valid,
+        scores=torch.ones(valid.shape),
+        iou=iou,
+        gt_boxes=gt,
+        cls_target=normalised_iou(iou, 0.25, 0.75) * valid,
+        reg_mask=(iou > 0.55) & valid,
+    )
 
 
 def test_refinement_loss_by_hand():
@@ -89,13 +103,17 @@ def test_refinement_loss_by_hand():
     valid = torch.tensor([[True, True, False]])
     cls = torch.tensor([[2.0, -1.0, 5.0]], requires_grad=True)
     reg = torch.zeros(1, 3, 7, requires_grad=True)
-    loss = RefinementLoss(RefinementLossConfig())(cls, reg, _targets(rois, gt, iou, valid), anchor=torch.zeros(()))
+    loss = RefinementLoss(RefinementLossConfig())(
+        cls, reg, _targets(rois, gt, iou, valid), anchor=torch.zeros(())
+    )
     sig = torch.sigmoid(torch.tensor([2.0, -1.0]))
     want_cls = -(torch.log(sig[0]) + (0.5 * torch.log(sig[1]) + 0.5 * torch.log(1 - sig[1]))) / 2
     torch.testing.assert_close(loss["refine_cls"], want_cls)
     t = 0.3 / math.hypot(4, 2)  # only the first ROI is foreground; residual target x only
-    torch.testing.assert_close(loss["refine_reg"], torch.tensor(0.5 * t * t * 9), atol=1e-6, rtol=0)  # t < beta
-    torch.testing.assert_close(loss["refine_corner"], torch.tensor(0.5 * 0.3 ** 2), atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        loss["refine_reg"], torch.tensor(0.5 * t * t * 9), atol=1e-6, rtol=0
+    )  # t < beta
+    torch.testing.assert_close(loss["refine_corner"], torch.tensor(0.5 * 0.3**2), atol=1e-6, rtol=0)
     sum(loss.values()).backward()
     assert float(cls.grad[0, 2]) == 0.0  # the invalid ROI gets no gradient
 
@@ -104,8 +122,12 @@ def test_refinement_loss_without_foreground_is_zero_and_attached():
     rois = torch.tensor([[[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]]])
     anchor = torch.zeros((), requires_grad=True) * 1.0
     reg = torch.zeros(1, 1, 7, requires_grad=True)
-    loss = RefinementLoss()(torch.zeros(1, 1, requires_grad=True), reg,
-                            _targets(rois, rois, torch.tensor([[0.0]]), torch.tensor([[True]])), anchor)
+    loss = RefinementLoss()(
+        torch.zeros(1, 1, requires_grad=True),
+        reg,
+        _targets(rois, rois, torch.tensor([[0.0]]), torch.tensor([[True]])),
+        anchor,
+    )
     assert float(loss["refine_reg"].detach()) == 0.0 and float(loss["refine_corner"].detach()) == 0.0
     assert loss["refine_reg"].requires_grad
 

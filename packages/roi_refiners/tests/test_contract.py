@@ -24,8 +24,16 @@ class TestRoiFeatureEncoderAblationsContract(RefinerContract):
     """The ablation variants keep the contract: multi-head attention, all-at-once, `vertices`."""
 
     def make_refiner(self):
-        return RoiFeatureEncoder(small_config(attention="multihead", heads=2, scheme="all_at_once", depth=2,
-                                              position_encoding="vertices", auxiliary=None))
+        return RoiFeatureEncoder(
+            small_config(
+                attention="multihead",
+                heads=2,
+                scheme="all_at_once",
+                depth=2,
+                position_encoding="vertices",
+                auxiliary=None,
+            )
+        )
 
     def make_rpn_output(self, gt, num_proposals, seed=0):
         return DummyRPN().make_output(gt, num_proposals, seed)
@@ -47,8 +55,9 @@ def test_missing_or_mismatched_feature_maps_fail_clearly():
     del feats["x_conv3"]
     with pytest.raises(ValueError, match="missing \\['x_conv3'\\]"):
         rfe(RPNOutput(out.proposals, feats))
-    wrong = RoiFeatureEncoder(small_config(sources=(small_config().sources[0].__class__("x_conv4", 5, 4),),
-                                           auxiliary=None)).eval()
+    wrong = RoiFeatureEncoder(
+        small_config(sources=(small_config().sources[0].__class__("x_conv4", 5, 4),), auxiliary=None)
+    ).eval()
     with pytest.raises(ValueError, match="expected 5 channels, got 8"):
         wrong(out)
     assert wrong.required_features == [FeatureSpec("x_conv4", 5)]
@@ -80,7 +89,9 @@ def test_eval_with_gt_gives_losses_on_the_proposals():
     gt = make_gt()
     out = rfe(DummyRPN().make_output(gt, 5), gt)
     assert out.boxes.shape[:2] == (2, 5)
-    assert {"refine_cls", "refine_reg", "refine_corner", "aux_cls", "aux_part", "aux_center"} == set(out.losses)
+    assert {"refine_cls", "refine_reg", "refine_corner", "aux_cls", "aux_part", "aux_center"} == set(
+        out.losses
+    )
 
 
 def test_config_errors():

@@ -26,8 +26,11 @@ def _read_shapes(path, prefix=""):
 
 def test_kitti_listing_loads_strictly_with_the_official_parameter_count(reference_dir):
     official = _read_shapes(reference_dir / "official_rfe_kitti_state_dict_shapes.txt")
-    n_official = sum(v.numel() for k, v in official.items() if not k.endswith("num_batches_tracked")
-                     and "running_" not in k)
+    n_official = sum(
+        v.numel()
+        for k, v in official.items()
+        if not k.endswith("num_batches_tracked") and "running_" not in k
+    )
     assert n_official == 2_380_808
     model = RoiFeatureEncoder(RoiFeatureEncoderConfig(auxiliary=None))
     assert sum(p.numel() for p in model.parameters()) == 2_380_808
@@ -57,13 +60,15 @@ def test_all_at_once_layout(reference_dir):
     flat = {}
     for k, v in official.items():
         if k.startswith("attn_stack.0."):
-            flat["attn_stack." + k[len("attn_stack.0."):]] = v
+            flat["attn_stack." + k[len("attn_stack.0.") :]] = v
         elif not k.startswith("attn_stack."):
             flat[k] = v
     model = RoiFeatureEncoder(RoiFeatureEncoderConfig(scheme="all_at_once", depth=3, auxiliary=None))
     model.load_state_dict(from_apro3d_official(flat), strict=True)
-    assert torch.equal(model.scheme.stack[2].attention.query.weight,
-                       official["attn_stack.0.metaformer_stack.2.mixer.make_Q.weight"])
+    assert torch.equal(
+        model.scheme.stack[2].attention.query.weight,
+        official["attn_stack.0.metaformer_stack.2.mixer.make_Q.weight"],
+    )
     without_heads = {k: v for k, v in flat.items() if not k.startswith("cls_layers")}
     with pytest.raises(ValueError, match="cls_layers"):
         from_apro3d_official(without_heads)
@@ -73,6 +78,8 @@ def test_unknown_keys_raise():
     with pytest.raises(ValueError, match="unknown ROI-head key"):
         from_apro3d_official({"something_else.weight": torch.zeros(1)})
     with pytest.raises(ValueError, match="unknown whole-model key"):
-        from_apro3d_official({"roi_head.src_dim_matcher.0.weight": torch.zeros(2, 2), "optimizer.x": torch.zeros(1)})
+        from_apro3d_official(
+            {"roi_head.src_dim_matcher.0.weight": torch.zeros(2, 2), "optimizer.x": torch.zeros(1)}
+        )
     with pytest.raises(ValueError, match="non-empty mapping"):
         from_apro3d_official({})

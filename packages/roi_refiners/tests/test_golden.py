@@ -21,30 +21,44 @@ def golden(reference_dir):
 
 
 def _model(meta) -> RoiFeatureEncoder:
-    sources = tuple(PoolSource(n, c, m) for n, c, m in
-                    zip(meta["pool_sources"], meta["source_channels"], meta["points_per_source"], strict=True))
+    sources = tuple(
+        PoolSource(n, c, m)
+        for n, c, m in zip(
+            meta["pool_sources"], meta["source_channels"], meta["points_per_source"], strict=True
+        )
+    )
     d = meta["attention_dim"]
     cfg = RoiFeatureEncoderConfig(
-        num_classes=meta["n_class_embeddings"], sources=sources, attention_dim=d,
-        hidden_dim=int(d * meta["hidden_scale"]), repetitions=meta["n_repetition"],
-        shared_fc=tuple(meta["shared_fc"]), cls_fc=tuple(meta["cls_fc"]), reg_fc=tuple(meta["reg_fc"]),
-        position_encoding="center_and_vertices", auxiliary=None)
+        num_classes=meta["n_class_embeddings"],
+        sources=sources,
+        attention_dim=d,
+        hidden_dim=int(d * meta["hidden_scale"]),
+        repetitions=meta["n_repetition"],
+        shared_fc=tuple(meta["shared_fc"]),
+        cls_fc=tuple(meta["cls_fc"]),
+        reg_fc=tuple(meta["reg_fc"]),
+        position_encoding="center_and_vertices",
+        auxiliary=None,
+    )
     return RoiFeatureEncoder(cfg)
 
 
 def _run(golden):
     arrays, meta = golden
     model = _model(meta)
-    params = {k[len("param/"):]: v for k, v in arrays.items() if k.startswith("param/")}
+    params = {k[len("param/") :]: v for k, v in arrays.items() if k.startswith("param/")}
     model.load_state_dict(from_apro3d_official(params), strict=True)
     model.eval()
     rois = arrays["input/rois"]
     pooled = {}
     for src in meta["pool_sources"]:
         xyz = arrays[f"input/pooled_xyz/{src}"]
-        pooled[src] = PooledPoints(xyz=xyz, features=arrays[f"input/pooled_feat/{src}"],
-                                   empty=torch.zeros(rois.shape[0], dtype=torch.bool),
-                                   count=torch.full((rois.shape[0],), xyz.shape[1]))
+        pooled[src] = PooledPoints(
+            xyz=xyz,
+            features=arrays[f"input/pooled_feat/{src}"],
+            empty=torch.zeros(rois.shape[0], dtype=torch.bool),
+            count=torch.full((rois.shape[0],), xyz.shape[1]),
+        )
     with torch.no_grad():
         feat = model.encode(pooled, rois[:, 3:6], arrays["input/roi_labels"] - 1)
         cls, reg = model.heads(feat)
@@ -76,14 +90,20 @@ def test_golden_fails_with_a_perturbed_weight(golden):
     """The comparison is sensitive: one changed weight breaks it."""
     arrays, meta = golden
     model = _model(meta)
-    params = {k[len("param/"):]: v.clone() for k, v in arrays.items() if k.startswith("param/")}
+    params = {k[len("param/") :]: v.clone() for k, v in arrays.items() if k.startswith("param/")}
     params["attn_stack.1.metaformer_stack.2.mixer.make_KV.weight"][40, 3] += 0.5  # a value row
     model.load_state_dict(from_apro3d_official(params))
     model.eval()
     rois = arrays["input/rois"]
-    pooled = {s: PooledPoints(arrays[f"input/pooled_xyz/{s}"], arrays[f"input/pooled_feat/{s}"],
-                              torch.zeros(5, dtype=torch.bool), torch.ones(5, dtype=torch.int64))
-              for s in meta["pool_sources"]}
+    pooled = {
+        s: PooledPoints(
+            arrays[f"input/pooled_xyz/{s}"],
+            arrays[f"input/pooled_feat/{s}"],
+            torch.zeros(5, dtype=torch.bool),
+            torch.ones(5, dtype=torch.int64),
+        )
+        for s in meta["pool_sources"]
+    }
     with torch.no_grad():
         feat = model.encode(pooled, rois[:, 3:6], arrays["input/roi_labels"] - 1)
     assert not np.allclose(feat.numpy(), arrays["output/roi_feature"].numpy(), rtol=1e-5)

@@ -11,13 +11,20 @@ from apro3d.roi_refiners.point_head import AuxiliaryPointHead, AuxiliaryPointHea
 
 
 def _gt():
-    return GroundTruth(torch.tensor([[[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, math.pi / 2]]]), torch.tensor([[1]]),
-                       torch.ones(1, 1, dtype=torch.bool))
+    return GroundTruth(
+        torch.tensor([[[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, math.pi / 2]]]),
+        torch.tensor([[1]]),
+        torch.ones(1, 1, dtype=torch.bool),
+    )
 
 
-POINTS = torch.tensor([[0.5, -0.25, 0.5],   # inside
-                       [1.05, 0.0, 0.0],     # only inside the box enlarged by 0.2: ignored
-                       [3.0, 0.0, 0.0]])     # background
+POINTS = torch.tensor(
+    [
+        [0.5, -0.25, 0.5],  # inside
+        [1.05, 0.0, 0.0],  # only inside the box enlarged by 0.2: ignored
+        [3.0, 0.0, 0.0],
+    ]
+)  # background
 
 
 def test_parameter_count_is_the_official_one():
@@ -49,8 +56,14 @@ def test_losses_ignore_margin_points_and_normalise_by_positives():
     want_cls = sigmoid_focal_loss(cls[[0, 2]], torch.tensor([1.0, 0.0]), 0.25, 2.0).sum() / 1
     torch.testing.assert_close(losses["aux_cls"], want_cls)
     # the ignored point's features do not change the classification loss; the background's do
-    pf2 = {"a": PointFeatures(POINTS, torch.cat([feats[:1], feats[1:2] * 5, feats[2:]]),
-                              torch.zeros(3, dtype=torch.int64), stride=4)}
+    pf2 = {
+        "a": PointFeatures(
+            POINTS,
+            torch.cat([feats[:1], feats[1:2] * 5, feats[2:]]),
+            torch.zeros(3, dtype=torch.int64),
+            stride=4,
+        )
+    }
     torch.testing.assert_close(head(pf2, _gt())["aux_cls"], losses["aux_cls"])
     assert losses["aux_part"] > 0 and losses["aux_center"] > 0
 
@@ -66,7 +79,9 @@ def test_focal_loss_by_hand():
 def test_no_gt_gives_finite_losses():
     head = AuxiliaryPointHead(AuxiliaryPointHeadConfig(sources=(("a", 4),), unified_dim=4, hidden=8)).eval()
     pf = {"a": PointFeatures(POINTS, torch.randn(3, 4), torch.zeros(3, dtype=torch.int64), stride=4)}
-    no_gt = GroundTruth(torch.zeros(1, 0, 7), torch.zeros(1, 0, dtype=torch.int64), torch.zeros(1, 0, dtype=torch.bool))
+    no_gt = GroundTruth(
+        torch.zeros(1, 0, 7), torch.zeros(1, 0, dtype=torch.int64), torch.zeros(1, 0, dtype=torch.bool)
+    )
     losses = head(pf, no_gt)
     assert all(torch.isfinite(v) for v in losses.values())
     assert float(losses["aux_part"].detach()) == 0.0

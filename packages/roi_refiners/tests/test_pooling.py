@@ -39,8 +39,9 @@ def brute_force(xyz, batch_index, rois, roi_frame, m, extra):
             ly = -sx * math.sin(h) + sy * math.cos(h)
             if abs(pz - z) <= dz / 2 and abs(lx) < dx / 2 and abs(ly) < dy / 2:
                 found.append(j)
-        out.append(None if not found else [found[k % len(found)] for k in range(m)] if len(found) < m
-                   else found[:m])
+        out.append(
+            None if not found else [found[k % len(found)] for k in range(m)] if len(found) < m else found[:m]
+        )
     return out
 
 
@@ -52,11 +53,18 @@ def canonical(p, roi):
 
 def scene(seed, n=300, b=2, r=6):
     g = torch.Generator().manual_seed(seed)
-    xyz = torch.rand(n, 3, generator=g, dtype=torch.float64) * torch.tensor([10.0, 10.0, 3.0], dtype=torch.float64)
+    xyz = torch.rand(n, 3, generator=g, dtype=torch.float64) * torch.tensor(
+        [10.0, 10.0, 3.0], dtype=torch.float64
+    )
     bi = torch.randint(0, b, (n,), generator=g)
-    rois = torch.cat([torch.rand(r, 3, generator=g, dtype=torch.float64) * torch.tensor([10.0, 10.0, 3.0]),
-                      0.3 + torch.rand(r, 3, generator=g, dtype=torch.float64) * 3,
-                      (torch.rand(r, 1, generator=g, dtype=torch.float64) - 0.5) * 7], 1)
+    rois = torch.cat(
+        [
+            torch.rand(r, 3, generator=g, dtype=torch.float64) * torch.tensor([10.0, 10.0, 3.0]),
+            0.3 + torch.rand(r, 3, generator=g, dtype=torch.float64) * 3,
+            (torch.rand(r, 1, generator=g, dtype=torch.float64) - 0.5) * 7,
+        ],
+        1,
+    )
     frame = torch.randint(0, b, (r,), generator=g)
     return xyz, bi, rois, frame
 
@@ -107,9 +115,13 @@ def test_counts_agree_with_box_ops_points_in_boxes():
 def test_empty_and_single_point_rois():
     xyz = torch.tensor([[1.0, 1.0, 0.0], [5.0, 5.0, 0.0], [5.2, 5.0, 0.1]])
     bi = torch.zeros(3, dtype=torch.int64)
-    rois = torch.tensor([[1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.3],   # holds point 0 only
-                         [-9.0, -9.0, 0.0, 1.0, 1.0, 1.0, 0.0],  # holds nothing
-                         [5.1, 5.0, 0.0, 1.0, 1.0, 1.0, 0.0]])   # holds points 1, 2
+    rois = torch.tensor(
+        [
+            [1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.3],  # holds point 0 only
+            [-9.0, -9.0, 0.0, 1.0, 1.0, 1.0, 0.0],  # holds nothing
+            [5.1, 5.0, 0.0, 1.0, 1.0, 1.0, 0.0],
+        ]
+    )  # holds points 1, 2
     pooled = pool_points(_pf(xyz, bi), rois, torch.zeros(3, dtype=torch.int64), 4, EXTRA, 1)
     assert pooled.empty.tolist() == [False, True, False]
     assert pooled.count.tolist() == [1, 0, 2]
@@ -197,15 +209,34 @@ def test_cuda_kernel_on_simulator_matches_cpu_kernel():
     n = 300  # > 2 chunks of 128 threads
     xyz = (torch.rand(n, 3, generator=g) * torch.tensor([6.0, 6.0, 2.0])).float()
     start = torch.tensor([0, 170, n])  # two frames, points sorted by frame
-    boxes = torch.tensor([[3.0, 3.0, 1.0, 3.0, 2.0, 2.0, 0.4], [1.0, 1.0, 1.0, 2.0, 2.0, 2.0, -0.3],
-                          [-5.0, -5.0, 0.0, 1.0, 1.0, 1.0, 0.0], [4.0, 2.0, 1.0, 0.6, 0.6, 2.0, 1.0]])
+    boxes = torch.tensor(
+        [
+            [3.0, 3.0, 1.0, 3.0, 2.0, 2.0, 0.4],
+            [1.0, 1.0, 1.0, 2.0, 2.0, 2.0, -0.3],
+            [-5.0, -5.0, 0.0, 1.0, 1.0, 1.0, 0.0],
+            [4.0, 2.0, 1.0, 0.6, 0.6, 2.0, 1.0],
+        ]
+    )
     frame = torch.tensor([0, 1, 0, 1])
     m = 7
     cpu_idx, cpu_cnt = pool_point_indices(xyz, start, boxes, frame, m)
     env = dict(os.environ, NUMBA_ENABLE_CUDASIM="1")
-    args = {"xyz": xyz.tolist(), "start": start.tolist(), "boxes": boxes.tolist(), "frame": frame.tolist(), "m": m}
-    res = subprocess.run([sys.executable, "-c", _SIM_SCRIPT], input=json.dumps(args), capture_output=True,
-                         text=True, env=env, timeout=300, check=False)
+    args = {
+        "xyz": xyz.tolist(),
+        "start": start.tolist(),
+        "boxes": boxes.tolist(),
+        "frame": frame.tolist(),
+        "m": m,
+    }
+    res = subprocess.run(
+        [sys.executable, "-c", _SIM_SCRIPT],
+        input=json.dumps(args),
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        check=False,
+    )
     assert res.returncode == 0, res.stderr
     got = json.loads(res.stdout.strip().splitlines()[-1])
     assert got["count"] == cpu_cnt.tolist()

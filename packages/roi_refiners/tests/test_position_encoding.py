@@ -24,15 +24,26 @@ def test_27d_encoding_by_hand():
     # ROI of size (4, 2, 1): half sizes (2, 1, 0.5). Point p = (1, 0.5, -0.25).
     sizes = torch.tensor([[4.0, 2.0, 1.0]])
     p = torch.tensor([[[1.0, 0.5, -0.25]]])
-    kps = [(0, 0, 0), (2, -1, 0.5), (2, 1, 0.5), (2, 1, -0.5), (2, -1, -0.5),
-           (-2, -1, 0.5), (-2, 1, 0.5), (-2, 1, -0.5), (-2, -1, -0.5)]
+    kps = [
+        (0, 0, 0),
+        (2, -1, 0.5),
+        (2, 1, 0.5),
+        (2, 1, -0.5),
+        (2, -1, -0.5),
+        (-2, -1, 0.5),
+        (-2, 1, 0.5),
+        (-2, 1, -0.5),
+        (-2, -1, -0.5),
+    ]
     want = []
     for kx, ky, kz in kps:
         want += [1.0 - kx, 0.5 - ky, -0.25 - kz]
     np.testing.assert_allclose(point_encoding(p, sizes)[0, 0].numpy(), want)
     np.testing.assert_allclose(roi_keypoints(sizes)[0].numpy(), np.array(kps, dtype=float))
     # the 8 vertices are the box's corners: every sign combination once
-    assert {tuple(np.sign(k)) for k in kps[1:]} == {(sx, sy, sz) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)}
+    assert {tuple(np.sign(k)) for k in kps[1:]} == {
+        (sx, sy, sz) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)
+    }
 
 
 @settings(max_examples=30, deadline=None)
@@ -56,20 +67,29 @@ def test_empty_rois_encodings():
     assert float(position_mlp_input(pts + 1, sizes, empty, "vertices")[0].abs().sum()) == 0
     assert float(position_mlp_input(pts + 1, sizes, empty, "center")[0].abs().sum()) == 0
     # as the official code: the key's own encoding 0 - k_i remains
-    torch.testing.assert_close(position_mlp_input(pts + 1, sizes, empty, "center_and_vertices")[0, 0],
-                               -roi_keypoints(sizes)[0].reshape(27))
+    torch.testing.assert_close(
+        position_mlp_input(pts + 1, sizes, empty, "center_and_vertices")[0, 0],
+        -roi_keypoints(sizes)[0].reshape(27),
+    )
     with pytest.raises(ValueError, match="position_encoding"):
         position_mlp_input(pts, sizes, empty, "corners")
-    assert [position_input_dim(m) for m in ("none", "center", "center_and_vertices", "vertices")] == [0, 3, 27, 27]
+    assert [position_input_dim(m) for m in ("none", "center", "center_and_vertices", "vertices")] == [
+        0,
+        3,
+        27,
+        27,
+    ]
 
 
 def _pooled(g, r, sizes_scale=1.0):
     out = {}
     for s in SMALL_SOURCES:
-        out[s.name] = PooledPoints(xyz=torch.randn(r, s.num_points, 3, generator=g, dtype=torch.float64),
-                                   features=torch.randn(r, s.num_points, s.channels, generator=g, dtype=torch.float64),
-                                   empty=torch.zeros(r, dtype=torch.bool),
-                                   count=torch.full((r,), s.num_points))
+        out[s.name] = PooledPoints(
+            xyz=torch.randn(r, s.num_points, 3, generator=g, dtype=torch.float64),
+            features=torch.randn(r, s.num_points, s.channels, generator=g, dtype=torch.float64),
+            empty=torch.zeros(r, dtype=torch.bool),
+            count=torch.full((r,), s.num_points),
+        )
     return out
 
 
@@ -77,7 +97,11 @@ def test_27d_model_equals_a_centre_only_model():
     """The paper's 27-d encoding is a centre-only encoding in disguise: a centre-only model whose
     first position layer is the sum of the 27-d layer's nine 3-column blocks gives the same output."""
     torch.manual_seed(0)
-    m27 = RoiFeatureEncoder(small_config(position_encoding="center_and_vertices", auxiliary=None)).double().eval()
+    m27 = (
+        RoiFeatureEncoder(small_config(position_encoding="center_and_vertices", auxiliary=None))
+        .double()
+        .eval()
+    )
     m3 = RoiFeatureEncoder(small_config(position_encoding="center", auxiliary=None)).double().eval()
     sd = m27.state_dict()
     for k, v in list(sd.items()):

@@ -10,8 +10,17 @@ from apro3d.roi_refiners.postprocess import PostProcessConfig, select_detections
 
 
 def test_threshold_nms_and_validity():
-    boxes = torch.tensor([[[0.0, 0, 0, 4, 2, 1.5, 0], [0.2, 0, 0, 4, 2, 1.5, 0], [10, 0, 0, 4, 2, 1.5, 0],
-                           [20, 0, 0, 4, 2, 1.5, 0], [30, 0, 0, 4, 2, 1.5, 0]]])
+    boxes = torch.tensor(
+        [
+            [
+                [0.0, 0, 0, 4, 2, 1.5, 0],
+                [0.2, 0, 0, 4, 2, 1.5, 0],
+                [10, 0, 0, 4, 2, 1.5, 0],
+                [20, 0, 0, 4, 2, 1.5, 0],
+                [30, 0, 0, 4, 2, 1.5, 0],
+            ]
+        ]
+    )
     scores = torch.tensor([[0.5, 0.9, 0.3, 0.05, 0.8]])
     labels = torch.tensor([[0, 1, 2, 0, 1]])
     valid = torch.tensor([[True, True, True, True, False]])
@@ -26,8 +35,12 @@ def test_threshold_nms_and_validity():
 
 
 def test_empty_frame_and_config_errors():
-    out = RefinerOutput(torch.zeros(2, 0, 7), torch.zeros(2, 0), torch.zeros(2, 0, dtype=torch.int64),
-                        torch.zeros(2, 0, dtype=torch.bool))
+    out = RefinerOutput(
+        torch.zeros(2, 0, 7),
+        torch.zeros(2, 0),
+        torch.zeros(2, 0, dtype=torch.int64),
+        torch.zeros(2, 0, dtype=torch.bool),
+    )
     assert [len(d) for d in select_detections(out)] == [0, 0]
     with pytest.raises(ValueError, match="nms_iou"):
         PostProcessConfig(nms_iou=0.0)

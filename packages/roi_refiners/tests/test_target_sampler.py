@@ -27,14 +27,16 @@ def frame(shifts, labels=None, gt_label=0):
     labels = torch.tensor(labels if labels is not None else [0] * k).view(1, k)
     valid = torch.ones(1, k, dtype=torch.bool)
     scores = torch.rand(1, k)
-    gt = GroundTruth(torch.tensor([CAR]).view(1, 1, 7), torch.tensor([[gt_label]]), torch.ones(1, 1, dtype=torch.bool))
+    gt = GroundTruth(
+        torch.tensor([CAR]).view(1, 1, 7), torch.tensor([[gt_label]]), torch.ones(1, 1, dtype=torch.bool)
+    )
     return boxes, labels, valid, scores, gt
 
 
-FG = [0.0, 0.0, 1.0, 1.0, 1.0]          # IoU 1, 1, 0.6, 0.6, 0.6
-HARD = [2.667] * 9                       # IoU 0.2
-GAP = [1.714] * 4                        # IoU 0.4: neither fg nor bg
-EASY = [10.0] * 5                        # IoU 0
+FG = [0.0, 0.0, 1.0, 1.0, 1.0]  # IoU 1, 1, 0.6, 0.6, 0.6
+HARD = [2.667] * 9  # IoU 0.2
+GAP = [1.714] * 4  # IoU 0.4: neither fg nor bg
+EASY = [10.0] * 5  # IoU 0
 
 
 def test_sampling_counts_and_thresholds():
@@ -85,7 +87,8 @@ def test_same_class_matching():
     """A proposal on top of the GT box but of another class is background (IoU 0)."""
     torch.manual_seed(0)
     t = RoiTargetSampler(RoiTargetConfig(rois_per_frame=4, add_gt_to_candidates=False)).sample(
-        *frame([0.0, 0.0], labels=[1, 1], gt_label=0))
+        *frame([0.0, 0.0], labels=[1, 1], gt_label=0)
+    )
     assert t.valid.all() and float(t.iou.max()) == 0.0 and (t.labels == 1).all()
 
 
@@ -120,8 +123,9 @@ def test_assign_keeps_the_proposal_layout():
     t = RoiTargetSampler().assign(boxes, labels, valid, scores, gt)
     assert t.rois.shape == (1, 4, 7) and torch.equal(t.valid, valid)
     torch.testing.assert_close(t.iou[0], torch.tensor([1.0, 0.6, 0.0, iou_of(1.714)]), atol=1e-3, rtol=0)
-    torch.testing.assert_close(t.cls_target[0], torch.tensor([1.0, 0.7, 0.0, (iou_of(1.714) - 0.25) / 0.5]),
-                               atol=2e-3, rtol=0)
+    torch.testing.assert_close(
+        t.cls_target[0], torch.tensor([1.0, 0.7, 0.0, (iou_of(1.714) - 0.25) / 0.5]), atol=2e-3, rtol=0
+    )
 
 
 def test_normalised_iou_by_hand():

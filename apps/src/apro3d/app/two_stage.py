@@ -42,8 +42,9 @@ class TwoStageDetector(nn.Module):
         super().__init__()
         for name, obj, attr in (("rpn", rpn, "feature_channels"), ("refiner", refiner, "required_features")):
             if not isinstance(obj, nn.Module) or not hasattr(obj, attr):
-                raise ValueError(f"{name}: expected a torch.nn.Module with a {attr!r} attribute, "
-                                 f"got {type(obj).__name__}")
+                raise ValueError(
+                    f"{name}: expected a torch.nn.Module with a {attr!r} attribute, got {type(obj).__name__}"
+                )
         check_feature_specs(refiner.required_features, rpn.feature_channels)
         self.rpn = rpn
         self.refiner = refiner
@@ -55,7 +56,9 @@ class TwoStageDetector(nn.Module):
         refined = self.refiner(rpn_out, gt)
         losses = {f"rpn.{k}": v for k, v in rpn_out.losses.items()}
         losses.update({f"refiner.{k}": v for k, v in refined.losses.items()})
-        loss = torch.stack([v.reshape(()) for v in losses.values()]).sum() if gt is not None and losses else None
+        loss = (
+            torch.stack([v.reshape(()) for v in losses.values()]).sum() if gt is not None and losses else None
+        )
         return TwoStageOutput(rpn=rpn_out, refined=refined, losses=losses, loss=loss)
 
     @torch.no_grad()

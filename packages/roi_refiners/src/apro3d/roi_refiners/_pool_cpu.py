@@ -41,8 +41,19 @@ def pool_indices_cpu(xyz, frame_start, boxes, box_frame, num_samples, out_idx, o
         sina = math.sin(np.float64(boxes[r, 6]))
         cnt = 0
         for j in range(frame_start[b], frame_start[b + 1]):
-            if _inside(np.float64(xyz[j, 0]), np.float64(xyz[j, 1]), np.float64(xyz[j, 2]),
-                       cx, cy, cz, hx, hy, hz, cosa, sina):
+            if _inside(
+                np.float64(xyz[j, 0]),
+                np.float64(xyz[j, 1]),
+                np.float64(xyz[j, 2]),
+                cx,
+                cy,
+                cz,
+                hx,
+                hy,
+                hz,
+                cosa,
+                sina,
+            ):
                 if cnt < num_samples:
                     out_idx[r, cnt] = j
                 cnt += 1

@@ -52,8 +52,9 @@ def _pool_indices_kernel(xyz, frame_start, boxes, box_frame, num_samples, out_id
         j = chunk + t
         inside = 0
         if j < stop:
-            if _inside(float64(xyz[j, 0]), float64(xyz[j, 1]), float64(xyz[j, 2]),
-                       cx, cy, cz, hx, hy, hz, cosa, sina):
+            if _inside(
+                float64(xyz[j, 0]), float64(xyz[j, 1]), float64(xyz[j, 2]), cx, cy, cz, hx, hy, hz, cosa, sina
+            ):
                 inside = 1
         flags[t] = inside
         cuda.syncthreads()
@@ -98,5 +99,6 @@ def pool_indices_cuda(xyz, frame_start, boxes, box_frame, num_samples, out_idx, 
     import torch
 
     stream = cuda.external_stream(torch.cuda.current_stream().cuda_stream) if torch.cuda.is_available() else 0
-    _pool_indices_kernel[n, _THREADS, stream](xyz, frame_start, boxes, box_frame, num_samples,
-                                              out_idx, out_count)
+    _pool_indices_kernel[n, _THREADS, stream](
+        xyz, frame_start, boxes, box_frame, num_samples, out_idx, out_count
+    )

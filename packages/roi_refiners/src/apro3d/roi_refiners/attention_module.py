@@ -42,13 +42,22 @@ class AttentionModule(nn.Module):
     (0: no position encoding); attention: ``vector`` or ``multihead``.
     """
 
-    def __init__(self, dim: int, hidden: int, position_dim: int, drop_path: float,
-                 attention: str = "vector", heads: int = 4):
+    def __init__(
+        self,
+        dim: int,
+        hidden: int,
+        position_dim: int,
+        drop_path: float,
+        attention: str = "vector",
+        heads: int = 4,
+    ):
         super().__init__()
         if attention not in ATTENTION_TYPES:
             raise ValueError(f"attention: expected one of {ATTENTION_TYPES}, got {attention!r}")
         self.norm_attention = nn.BatchNorm1d(dim)
-        self.attention = VectorAttention(dim, hidden) if attention == "vector" else MultiHeadAttention(dim, heads)
+        self.attention = (
+            VectorAttention(dim, hidden) if attention == "vector" else MultiHeadAttention(dim, heads)
+        )
         self.norm_mlp = nn.BatchNorm1d(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
         self.position_mlp = None

@@ -63,8 +63,9 @@ def _convert_module(prefix: str, rest: str, value: Tensor, out: dict[str, Tensor
     out[f"{prefix}.{_MODULE_MAP[module]}.{leaf}"] = value
 
 
-def _convert_fc(official: str, ours: str, items: dict[str, Tensor], out: dict[str, Tensor],
-                has_out: bool) -> None:
+def _convert_fc(
+    official: str, ours: str, items: dict[str, Tensor], out: dict[str, Tensor], has_out: bool
+) -> None:
     """Map an official nn.Sequential of Conv/BN(/ReLU/Dropout) by the order of its layers."""
     if not items:
         raise ValueError(f"state_dict: expected {official}.* keys, got none")
@@ -82,7 +83,9 @@ def _convert_fc(official: str, ours: str, items: dict[str, Tensor], out: dict[st
         raise ValueError(f"state_dict: {official} has {len(blocks)} convolutions and {len(norms)} norms")
     for k, (ci, ni) in enumerate(zip(blocks, norms, strict=True)):
         if set(by_index[ci]) != {"weight"}:
-            raise ValueError(f"state_dict: {official}.{ci} expected a bias-free conv, got {sorted(by_index[ci])}")
+            raise ValueError(
+                f"state_dict: {official}.{ci} expected a bias-free conv, got {sorted(by_index[ci])}"
+            )
         out[f"{ours}.blocks.{k}.linear.weight"] = _linear(by_index[ci]["weight"])
         for leaf, v in by_index[ni].items():
             out[f"{ours}.blocks.{k}.norm.{leaf}"] = v
@@ -135,7 +138,9 @@ def _convert_point_head(sd: Mapping[str, Tensor], out: dict[str, Tensor]) -> Non
 def from_apro3d_official(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """Official ROI-head (or whole-model) state dict -> ``RoiFeatureEncoder`` state dict."""
     if not isinstance(state_dict, Mapping) or not state_dict:
-        raise ValueError(f"state_dict: expected a non-empty mapping of names to tensors, got {type(state_dict).__name__}")
+        raise ValueError(
+            f"state_dict: expected a non-empty mapping of names to tensors, got {type(state_dict).__name__}"
+        )
     out: dict[str, Tensor] = {}
     whole = any(k.startswith(("roi_head.", "point_head.")) for k in state_dict)
     if not whole:
@@ -144,12 +149,14 @@ def from_apro3d_official(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
     roi, point = {}, {}
     for k, v in state_dict.items():
         if k.startswith("roi_head."):
-            roi[k[len("roi_head."):]] = v
+            roi[k[len("roi_head.") :]] = v
         elif k.startswith("point_head."):
-            point[k[len("point_head."):]] = v
+            point[k[len("point_head.") :]] = v
         elif not k.startswith(_RPN_PREFIXES):
-            raise ValueError(f"state_dict: unknown whole-model key {k!r} (expected roi_head., point_head. "
-                             f"or an RPN prefix {_RPN_PREFIXES})")
+            raise ValueError(
+                f"state_dict: unknown whole-model key {k!r} (expected roi_head., point_head. "
+                f"or an RPN prefix {_RPN_PREFIXES})"
+            )
     if not roi:
         raise ValueError("state_dict: a whole-model state dict without roi_head.* keys")
     _convert_roi_head(roi, out)

@@ -30,8 +30,14 @@ class FCStack(nn.Module):
     """``len(widths)`` FC blocks; ``dropout_after[i]`` says whether block i is followed by dropout;
     an optional final biased Linear to ``out_channels``."""
 
-    def __init__(self, c_in: int, widths: Sequence[int], dropout: float, dropout_after: Sequence[bool],
-                 out_channels: int | None = None):
+    def __init__(
+        self,
+        c_in: int,
+        widths: Sequence[int],
+        dropout: float,
+        dropout_after: Sequence[bool],
+        out_channels: int | None = None,
+    ):
         super().__init__()
         blocks = []
         for w, drop in zip(widths, dropout_after, strict=True):
@@ -47,8 +53,15 @@ class FCStack(nn.Module):
 
 
 class RefinementHeads(nn.Module):
-    def __init__(self, in_dim: int, shared: Sequence[int], cls: Sequence[int], reg: Sequence[int],
-                 dropout: float, code_size: int = 7):
+    def __init__(
+        self,
+        in_dim: int,
+        shared: Sequence[int],
+        cls: Sequence[int],
+        reg: Sequence[int],
+        dropout: float,
+        code_size: int = 7,
+    ):
         super().__init__()
         n = len(shared)
         self.shared = FCStack(in_dim, shared, dropout, [i != n - 1 for i in range(n)])

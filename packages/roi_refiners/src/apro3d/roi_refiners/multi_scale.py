@@ -32,8 +32,13 @@ def drop_path_schedule(n: int, max_drop_path: float) -> list[float]:
 
 
 class SequentialScheme(nn.Module):
-    def __init__(self, sources: Sequence[str], repetitions: int, max_drop_path: float,
-                 make_module: Callable[[float], AttentionModule]):
+    def __init__(
+        self,
+        sources: Sequence[str],
+        repetitions: int,
+        max_drop_path: float,
+        make_module: Callable[[float], AttentionModule],
+    ):
         super().__init__()
         if repetitions < 1:
             raise ValueError(f"repetitions: expected >= 1, got {repetitions}")
@@ -53,8 +58,13 @@ class SequentialScheme(nn.Module):
 
 
 class AllAtOnceScheme(nn.Module):
-    def __init__(self, sources: Sequence[str], depth: int, max_drop_path: float,
-                 make_module: Callable[[float], AttentionModule]):
+    def __init__(
+        self,
+        sources: Sequence[str],
+        depth: int,
+        max_drop_path: float,
+        make_module: Callable[[float], AttentionModule],
+    ):
         super().__init__()
         if depth < 1:
             raise ValueError(f"depth: expected >= 1, got {depth}")

@@ -33,7 +33,11 @@ class AuxiliaryPointHeadConfig:
     hidden: int = 128
     gt_extra_width: tuple[float, float, float] = (0.2, 0.2, 0.2)
     #: class mean sizes (dx, dy, dz) for the centre code, 0-based class order (KITTI Car, Ped, Cyc)
-    mean_sizes: tuple[tuple[float, float, float], ...] = ((3.9, 1.6, 1.56), (0.8, 0.6, 1.73), (1.76, 0.6, 1.73))
+    mean_sizes: tuple[tuple[float, float, float], ...] = (
+        (3.9, 1.6, 1.56),
+        (0.8, 0.6, 1.73),
+        (1.76, 0.6, 1.73),
+    )
     cls_weight: float = 1.0
     part_weight: float = 1.0
     center_weight: float = 1.0
@@ -60,8 +64,12 @@ def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float, gamma: flo
 
 
 def _branch(c_in: int, hidden: int, c_out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(c_in, hidden, bias=False), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True),
-                         nn.Linear(hidden, c_out))
+    return nn.Sequential(
+        nn.Linear(c_in, hidden, bias=False),
+        nn.BatchNorm1d(hidden),
+        nn.ReLU(inplace=True),
+        nn.Linear(hidden, c_out),
+    )
 
 
 class AuxiliaryPointHead(nn.Module):
@@ -88,7 +96,9 @@ class AuxiliaryPointHead(nn.Module):
         return torch.cat(xyz), torch.cat(bi), self.cls(x).squeeze(-1), self.part(x), self.center(x)
 
     @torch.no_grad()
-    def targets(self, xyz: Tensor, batch_index: Tensor, gt: GroundTruth) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def targets(
+        self, xyz: Tensor, batch_index: Tensor, gt: GroundTruth
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """fg (N,) bool, ignore (N,) bool, part targets (N, 3), centre targets (N, 3) (zero off fg)."""
         n = xyz.shape[0]
         fg = torch.zeros(n, dtype=torch.bool, device=xyz.device)
@@ -123,10 +133,15 @@ class AuxiliaryPointHead(nn.Module):
         fg, ignore, part_t, center_t = self.targets(xyz.detach(), bi, gt)
         n_pos = max(int(fg.sum()), 1)
         weights = (~ignore).to(cls.dtype) / n_pos
-        loss_cls = (sigmoid_focal_loss(cls, fg.to(cls.dtype), cfg.focal_alpha, cfg.focal_gamma) * weights).sum()
+        loss_cls = (
+            sigmoid_focal_loss(cls, fg.to(cls.dtype), cfg.focal_alpha, cfg.focal_gamma) * weights
+        ).sum()
         fgw = fg.to(cls.dtype)
         bce = F.binary_cross_entropy_with_logits(part, part_t.clamp(0.0, 1.0), reduction="none")
         loss_part = (bce.sum(-1) * fgw).sum() / (3 * n_pos)
         loss_center = (smooth_l1(center - center_t, cfg.smooth_l1_beta).sum(-1) * fgw).sum() / n_pos
-        return {"aux_cls": loss_cls * cfg.cls_weight, "aux_part": loss_part * cfg.part_weight,
-                "aux_center": loss_center * cfg.center_weight}
+        return {
+            "aux_cls": loss_cls * cfg.cls_weight,
+            "aux_part": loss_part * cfg.part_weight,
+            "aux_center": loss_center * cfg.center_weight,
+        }

@@ -34,13 +34,23 @@ class PooledPoints:
 
 
 def _check_boxes(boxes: Tensor, name: str) -> None:
-    if not isinstance(boxes, Tensor) or boxes.ndim != 2 or boxes.shape[1] < 7 or not boxes.is_floating_point():
-        got = f"shape {tuple(boxes.shape)} dtype {boxes.dtype}" if isinstance(boxes, Tensor) else type(boxes).__name__
+    if (
+        not isinstance(boxes, Tensor)
+        or boxes.ndim != 2
+        or boxes.shape[1] < 7
+        or not boxes.is_floating_point()
+    ):
+        got = (
+            f"shape {tuple(boxes.shape)} dtype {boxes.dtype}"
+            if isinstance(boxes, Tensor)
+            else type(boxes).__name__
+        )
         raise ValueError(f"{name}: expected a float (R, >=7) tensor, got {got}")
 
 
-def pool_point_indices(xyz: Tensor, frame_start: Tensor, boxes: Tensor, box_frame: Tensor,
-                       num_samples: int) -> tuple[Tensor, Tensor]:
+def pool_point_indices(
+    xyz: Tensor, frame_start: Tensor, boxes: Tensor, box_frame: Tensor, num_samples: int
+) -> tuple[Tensor, Tensor]:
     """Low-level kernel call. Points must be sorted by frame.
 
     xyz: (N, 3) float; frame_start: (B + 1,) int64 offsets of each frame's points; boxes: (R, 7) the
@@ -52,8 +62,10 @@ def pool_point_indices(xyz: Tensor, frame_start: Tensor, boxes: Tensor, box_fram
     _check_boxes(boxes, "boxes")
     n_frames = frame_start.shape[0] - 1
     if box_frame.numel() and (int(box_frame.min()) < 0 or int(box_frame.max()) >= n_frames):
-        raise ValueError(f"box_frame: expected frame indices in [0, {n_frames}), got range "
-                         f"[{int(box_frame.min())}, {int(box_frame.max())}]")
+        raise ValueError(
+            f"box_frame: expected frame indices in [0, {n_frames}), got range "
+            f"[{int(box_frame.min())}, {int(box_frame.max())}]"
+        )
     r = boxes.shape[0]
     dev = xyz.device
     idx = torch.zeros((r, num_samples), dtype=torch.int64, device=dev)
@@ -71,16 +83,31 @@ def pool_point_indices(xyz: Tensor, frame_start: Tensor, boxes: Tensor, box_fram
     elif dev.type == "cpu":
         from ._pool_cpu import pool_indices_cpu
 
-        pool_indices_cpu(xyz_c.numpy(), start_c.numpy(), boxes_c.numpy(), frame_c.numpy(), num_samples,
-                         idx.numpy(), count.numpy())
+        pool_indices_cpu(
+            xyz_c.numpy(),
+            start_c.numpy(),
+            boxes_c.numpy(),
+            frame_c.numpy(),
+            num_samples,
+            idx.numpy(),
+            count.numpy(),
+        )
     else:
         raise ValueError(f"xyz: expected a CPU or CUDA tensor, got device {dev}")
     return idx, count
 
 
-def pool_points(points: PointFeatures, rois: Tensor, roi_frame: Tensor, num_samples: int,
-                extra_width: tuple[float, float, float], batch_size: int, *,
-                shuffle: bool = False, detach: bool = True) -> PooledPoints:
+def pool_points(
+    points: PointFeatures,
+    rois: Tensor,
+    roi_frame: Tensor,
+    num_samples: int,
+    extra_width: tuple[float, float, float],
+    batch_size: int,
+    *,
+    shuffle: bool = False,
+    detach: bool = True,
+) -> PooledPoints:
     """Pool ``num_samples`` points of ``points`` for each ROI.
 
     rois: (R, 7+) LiDAR boxes; roi_frame: (R,) int64 frame of each ROI; batch_size: number of frames.
@@ -90,8 +117,10 @@ def pool_points(points: PointFeatures, rois: Tensor, roi_frame: Tensor, num_samp
     """
     _check_boxes(rois, "rois")
     if tuple(roi_frame.shape) != (rois.shape[0],) or roi_frame.dtype != torch.int64:
-        raise ValueError(f"roi_frame: expected an int64 ({rois.shape[0]},) tensor, got shape "
-                         f"{tuple(roi_frame.shape)} dtype {roi_frame.dtype}")
+        raise ValueError(
+            f"roi_frame: expected an int64 ({rois.shape[0]},) tensor, got shape "
+            f"{tuple(roi_frame.shape)} dtype {roi_frame.dtype}"
+        )
     if len(extra_width) != 3 or min(extra_width) < 0:
         raise ValueError(f"extra_width: expected 3 non-negative floats, got {extra_width!r}")
     dev = rois.device
@@ -99,8 +128,10 @@ def pool_points(points: PointFeatures, rois: Tensor, roi_frame: Tensor, num_samp
         raise ValueError(f"points: expected device {dev} like rois, got {points.xyz.device}")
     bi = points.batch_index
     if bi.numel() and (int(bi.min()) < 0 or int(bi.max()) >= batch_size):
-        raise ValueError(f"points.batch_index: expected values in [0, {batch_size}), got range "
-                         f"[{int(bi.min())}, {int(bi.max())}]")
+        raise ValueError(
+            f"points.batch_index: expected values in [0, {batch_size}), got range "
+            f"[{int(bi.min())}, {int(bi.max())}]"
+        )
     if shuffle:
         perm = torch.randperm(len(points), device=dev)
         order = perm[torch.argsort(bi[perm], stable=True)]
@@ -121,4 +152,3 @@ def pool_points(points: PointFeatures, rois: Tensor, roi_frame: Tensor, num_samp
     keep = (~empty).to(pooled_feat.dtype).view(-1, 1, 1)
     canon = points_to_box_frame(pooled_xyz, rois[:, :7].detach()) * keep.to(pooled_xyz.dtype)
     return PooledPoints(xyz=canon, features=pooled_feat * keep, empty=empty, count=count)
-

@@ -22,8 +22,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["POSITION_ENCODINGS", "roi_keypoints", "point_encoding", "position_mlp_input",
-           "position_input_dim"]
+__all__ = [
+    "POSITION_ENCODINGS",
+    "roi_keypoints",
+    "point_encoding",
+    "position_mlp_input",
+    "position_input_dim",
+]
 
 POSITION_ENCODINGS = ("none", "center", "center_and_vertices", "vertices")
 

@@ -25,8 +25,10 @@ class PostProcessConfig:
         if not 0.0 < self.nms_iou <= 1.0:
             raise ValueError(f"nms_iou: expected a value in (0, 1], got {self.nms_iou}")
         if self.max_before_nms < 1 or self.max_detections < 1:
-            raise ValueError(f"max_before_nms, max_detections: expected >= 1, got "
-                             f"{self.max_before_nms}, {self.max_detections}")
+            raise ValueError(
+                f"max_before_nms, max_detections: expected >= 1, got "
+                f"{self.max_before_nms}, {self.max_detections}"
+            )
 
 
 def select_detections(output: RefinerOutput, config: PostProcessConfig | None = None) -> list[Detections]:
@@ -39,8 +41,13 @@ def select_detections(output: RefinerOutput, config: PostProcessConfig | None = 
         keep = output.valid[b] & (output.scores[b] >= cfg.score_threshold)
         boxes, scores, labels = output.boxes[b][keep], output.scores[b][keep], output.labels[b][keep]
         if boxes.shape[0]:
-            kept = nms_bev(boxes.detach(), scores.detach(), cfg.nms_iou, pre_max_size=cfg.max_before_nms,
-                           post_max_size=cfg.max_detections)
+            kept = nms_bev(
+                boxes.detach(),
+                scores.detach(),
+                cfg.nms_iou,
+                pre_max_size=cfg.max_before_nms,
+                post_max_size=cfg.max_detections,
+            )
             boxes, scores, labels = boxes[kept], scores[kept], labels[kept]
         result.append(Detections(boxes=boxes, scores=scores, labels=labels))
     return result

@@ -94,13 +94,15 @@ class RoiFeatureEncoderConfig:
         if self.attention not in ATTENTION_TYPES:
             raise ValueError(f"attention: expected one of {ATTENTION_TYPES}, got {self.attention!r}")
         if self.position_encoding not in POSITION_ENCODINGS:
-            raise ValueError(f"position_encoding: expected one of {POSITION_ENCODINGS}, "
-                             f"got {self.position_encoding!r}")
+            raise ValueError(
+                f"position_encoding: expected one of {POSITION_ENCODINGS}, got {self.position_encoding!r}"
+            )
         if self.scheme not in SCHEMES:
             raise ValueError(f"scheme: expected one of {SCHEMES}, got {self.scheme!r}")
         if self.attention == "multihead" and (self.heads < 1 or self.attention_dim % self.heads):
-            raise ValueError(f"heads: expected a positive divisor of attention_dim {self.attention_dim}, "
-                             f"got {self.heads}")
+            raise ValueError(
+                f"heads: expected a positive divisor of attention_dim {self.attention_dim}, got {self.heads}"
+            )
         if not 0.0 <= self.max_drop_path < 1.0:
             raise ValueError(f"max_drop_path: expected a probability in [0, 1), got {self.max_drop_path}")
         if not 0.0 <= self.dropout < 1.0:
@@ -154,8 +156,10 @@ class RoiFeatureEncoder(nn.Module):
             have = {s.name: s.channels for s in cfg.sources}
             for spec in self.auxiliary.required_features:
                 if spec.name in have and have[spec.name] != spec.channels:
-                    raise ValueError(f"auxiliary: feature map {spec.name!r} has {spec.channels} channels "
-                                     f"there but {have[spec.name]} in sources")
+                    raise ValueError(
+                        f"auxiliary: feature map {spec.name!r} has {spec.channels} channels "
+                        f"there but {have[spec.name]} in sources"
+                    )
                 if spec.name not in have:
                     self.required_features.append(spec)
         self.reset_parameters()
@@ -188,8 +192,10 @@ class RoiFeatureEncoder(nn.Module):
         """
         cfg = self.config
         if roi_labels.numel() and (int(roi_labels.min()) < 0 or int(roi_labels.max()) >= cfg.num_classes):
-            raise ValueError(f"roi_labels: expected 0-based labels in [0, {cfg.num_classes}), got range "
-                             f"[{int(roi_labels.min())}, {int(roi_labels.max())}]")
+            raise ValueError(
+                f"roi_labels: expected 0-based labels in [0, {cfg.num_classes}), got range "
+                f"[{int(roi_labels.min())}, {int(roi_labels.max())}]"
+            )
         inputs = {}
         for src, proj in zip(cfg.sources, self.source_projections, strict=True):
             p = pooled[src.name]
@@ -198,12 +204,21 @@ class RoiFeatureEncoder(nn.Module):
         roi = self.class_embedding(roi_labels)
         return self.scheme(roi, inputs)
 
-    def pool(self, features: dict[str, PointFeatures], rois: Tensor, roi_frame: Tensor,
-             batch_size: int) -> dict[str, PooledPoints]:
+    def pool(
+        self, features: dict[str, PointFeatures], rois: Tensor, roi_frame: Tensor, batch_size: int
+    ) -> dict[str, PooledPoints]:
         cfg = self.config
         return {
-            s.name: pool_points(features[s.name], rois, roi_frame, s.num_points, cfg.pool_extra_width,
-                                batch_size, shuffle=self.training, detach=cfg.detach_pooled_features)
+            s.name: pool_points(
+                features[s.name],
+                rois,
+                roi_frame,
+                s.num_points,
+                cfg.pool_extra_width,
+                batch_size,
+                shuffle=self.training,
+                detach=cfg.detach_pooled_features,
+            )
             for s in cfg.sources
         }
 
@@ -228,8 +243,10 @@ class RoiFeatureEncoder(nn.Module):
         props = rpn_output.proposals
         missing = [s.name for s in self.required_features if s.name not in rpn_output.features]
         if missing:
-            raise ValueError(f"rpn_output.features: expected maps {[s.name for s in self.required_features]}, "
-                             f"missing {missing}; offered {sorted(rpn_output.features)}")
+            raise ValueError(
+                f"rpn_output.features: expected maps {[s.name for s in self.required_features]}, "
+                f"missing {missing}; offered {sorted(rpn_output.features)}"
+            )
         for s in self.required_features:
             ch = rpn_output.features[s.name].channels
             if ch != s.channels:
@@ -244,8 +261,10 @@ class RoiFeatureEncoder(nn.Module):
         rois = torch.where(valid.unsqueeze(-1), props.boxes[..., :7].detach(), unit)
         labels = torch.where(valid, props.labels, 0)
         if valid.any() and (int(labels[valid].min()) < 0 or int(labels[valid].max()) >= cfg.num_classes):
-            raise ValueError(f"proposals.labels: expected 0-based labels in [0, {cfg.num_classes}) for "
-                             f"valid proposals, got range [{int(labels[valid].min())}, {int(labels[valid].max())}]")
+            raise ValueError(
+                f"proposals.labels: expected 0-based labels in [0, {cfg.num_classes}) for "
+                f"valid proposals, got range [{int(labels[valid].min())}, {int(labels[valid].max())}]"
+            )
         scores_in = torch.where(valid, props.scores.detach(), 0.0)
         targets = None
         if gt is not None:
@@ -263,8 +282,9 @@ class RoiFeatureEncoder(nn.Module):
             losses.update(self.loss(cls, reg, targets, anchor=self._anchor_zero()))
             if self.auxiliary is not None:
                 losses.update(self.auxiliary(rpn_output.features, gt))
-        return RefinerOutput(boxes=boxes, scores=scores, labels=torch.where(valid, labels, 0),
-                             valid=valid, losses=losses)
+        return RefinerOutput(
+            boxes=boxes, scores=scores, labels=torch.where(valid, labels, 0), valid=valid, losses=losses
+        )
 
     def _anchor_zero(self) -> Tensor:
         """A zero attached to the parameters, so that a batch without any ROI still yields losses

@@ -54,11 +54,15 @@ class RoiTargetConfig:
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name}: expected a ratio in [0, 1], got {v}")
         if not 0.0 <= self.bg_iou_lo <= self.bg_iou <= self.fg_iou <= 1.0:
-            raise ValueError(f"IoU thresholds: expected 0 <= bg_iou_lo <= bg_iou <= fg_iou <= 1, got "
-                             f"{self.bg_iou_lo}, {self.bg_iou}, {self.fg_iou}")
+            raise ValueError(
+                f"IoU thresholds: expected 0 <= bg_iou_lo <= bg_iou <= fg_iou <= 1, got "
+                f"{self.bg_iou_lo}, {self.bg_iou}, {self.fg_iou}"
+            )
         if not 0.0 <= self.cls_bg_iou < self.cls_fg_iou <= 1.0:
-            raise ValueError(f"cls_bg_iou, cls_fg_iou: expected 0 <= bg < fg <= 1, got "
-                             f"{self.cls_bg_iou}, {self.cls_fg_iou}")
+            raise ValueError(
+                f"cls_bg_iou, cls_fg_iou: expected 0 <= bg < fg <= 1, got "
+                f"{self.cls_bg_iou}, {self.cls_fg_iou}"
+            )
 
 
 @dataclass(frozen=True)
@@ -147,12 +151,21 @@ class RoiTargetSampler:
     def _finish(self, rois, labels, valid, scores, iou, gt_boxes) -> RoiTargets:
         cfg = self.config
         cls_t = normalised_iou(iou, cfg.cls_bg_iou, cfg.cls_fg_iou) * valid.to(iou.dtype)
-        return RoiTargets(rois=rois, labels=labels, valid=valid, scores=scores, iou=iou, gt_boxes=gt_boxes,
-                          cls_target=cls_t, reg_mask=(iou > cfg.reg_fg_iou) & valid)
+        return RoiTargets(
+            rois=rois,
+            labels=labels,
+            valid=valid,
+            scores=scores,
+            iou=iou,
+            gt_boxes=gt_boxes,
+            cls_target=cls_t,
+            reg_mask=(iou > cfg.reg_fg_iou) & valid,
+        )
 
     # -- public ----------------------------------------------------------------------------------
-    def sample(self, rois: Tensor, labels: Tensor, valid: Tensor, scores: Tensor,
-               gt: GroundTruth) -> RoiTargets:
+    def sample(
+        self, rois: Tensor, labels: Tensor, valid: Tensor, scores: Tensor, gt: GroundTruth
+    ) -> RoiTargets:
         """Training: (B, S) ROIs sampled per frame from proposals (B, K, 7) (+ GT boxes)."""
         b_size = rois.shape[0]
         s = self.config.rois_per_frame
@@ -164,7 +177,8 @@ class RoiTargetSampler:
         out_sc = rois.new_zeros((b_size, s))
         for b in range(b_size):
             boxes, lab, sc, iou, matched = self._frame_candidates(
-                rois, labels, valid, scores, gt, b, self.config.add_gt_to_candidates)
+                rois, labels, valid, scores, gt, b, self.config.add_gt_to_candidates
+            )
             pick = self._subsample(iou)
             n = pick.numel()
             out_rois[b, :n] = boxes[pick]
@@ -175,8 +189,9 @@ class RoiTargetSampler:
             out_sc[b, :n] = sc[pick]
         return self._finish(out_rois, out_lab, out_valid, out_sc, out_iou, out_gt)
 
-    def assign(self, rois: Tensor, labels: Tensor, valid: Tensor, scores: Tensor,
-               gt: GroundTruth) -> RoiTargets:
+    def assign(
+        self, rois: Tensor, labels: Tensor, valid: Tensor, scores: Tensor, gt: GroundTruth
+    ) -> RoiTargets:
         """Evaluation: targets for every valid proposal, in the proposals' (B, K) layout."""
         iou = rois.new_zeros(valid.shape)
         gt_boxes = torch.zeros_like(rois[..., :7])
