@@ -1,11 +1,12 @@
 """Benchmark of apro3d.box_ops against shapely and plain numpy, on realistic KITTI-like scenes.
 
-    .venv/bin/python benchmarks/box_ops.py [--runs 7] [--quick]
+    .venv/bin/python benchmarks/box_ops.py [--runs 7] [--seed 0]
 
 Scenes: 25 car-sized ground-truth boxes in the KITTI range x in [0, 70.4], y in [-40, 40];
 proposals are the GT boxes with noise (centre sigma 0.6 m, sizes ±15 %, heading sigma 0.3 rad)
 plus 10 % uniform background proposals; scores fall with the amount of noise. Each entry is the
-median wall time of ``--runs`` calls (after one warm-up call that also compiles the numba kernels).
+median wall time of ``--runs`` calls (after one warm-up call that also compiles the numba kernels);
+baselines whose single call takes over a second are timed over 3 calls.
 "ours (1 thread)" runs with ``numba.set_num_threads(1)``, "ours (all cores)" with every core.
 
 Before timing, every result of ours is checked against the slow baselines (shapely / numpy):
@@ -97,8 +98,12 @@ def polygons(b: np.ndarray) -> np.ndarray:
 
 
 def shapely_inter_bev(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Intersection areas with shapely used well: an STRtree finds the candidate pairs."""
     pa, pb = polygons(a), polygons(b)
-    inter = shapely.area(shapely.intersection(pa[:, None], pb[None, :]))
+    tree = shapely.STRtree(pb)
+    ia, ib = tree.query(pa, predicate="intersects")
+    inter = np.zeros((len(a), len(b)))
+    inter[ia, ib] = shapely.area(shapely.intersection(pa[ia], pb[ib]))
     return inter
 
 
@@ -195,6 +200,29 @@ def greedy_nms(iou_row, boxes, scores, thr, pre, post):
     return order[np.array(keep, dtype=np.int64)]
 
 
+def shapely_nms(boxes, scores, thr, pre, post):
+    """Greedy NMS with an STRtree over the candidates: each kept box is intersected only with the
+    still-alive candidates whose polygons touch it."""
+    order = np.argsort(-scores, kind="stable")[:pre]
+    sb = boxes[order]
+    polys = polygons(sb)
+    area = sb[:, 3] * sb[:, 4]
+    tree = shapely.STRtree(polys)
+    alive = np.ones(len(order), dtype=bool)
+    keep = []
+    for i in range(len(order)):
+        if not alive[i]:
+            continue
+        keep.append(i)
+        if len(keep) == post:
+            break
+        cand = tree.query(polys[i], predicate="intersects")
+        cand = cand[(cand > i) & alive[cand]]
+        inter = shapely.area(shapely.intersection(polys[i], polys[cand]))
+        alive[cand[inter / (area[i] + area[cand] - inter) > thr]] = False
+    return order[np.array(keep, dtype=np.int64)]
+
+
 def numpy_points_in_boxes(points, boxes):
     """Brute force: every point in every box's frame, first containing box wins."""
     out = np.full(len(points), -1, dtype=np.int64)
@@ -205,7 +233,8 @@ def numpy_points_in_boxes(points, boxes):
         c, s = np.cos(b[6]), np.sin(b[6])
         lx = c * dx + s * dy
         ly = -s * dx + c * dy
-        inside = (np.abs(lx) <= b[3] / 2) & (np.abs(ly) <= b[4] / 2) & (np.abs(points[:, 2] - b[2]) <= b[5] / 2)
+        inside = (np.abs(lx) <= b[3] / 2) & (np.abs(ly) <= b[4] / 2)
+        inside &= np.abs(points[:, 2] - b[2]) <= b[5] / 2
         out[inside] = j
     return out
 
@@ -250,7 +279,8 @@ def fmt(ms: float | None) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=7)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -259,10 +289,15 @@ def main() -> None:
     gt = gt_boxes(rng)
     rows = []
 
-    def add(name, ours, shapely_fn, numpy_fn, target, slow_runs=None):
+    def add(name, ours, shapely_fn, numpy_fn, target):
         one, allc = ours_both(ours, runs)
-        sr = slow_runs or runs
-        rows.append((name, one, allc, median_ms(shapely_fn, sr), median_ms(numpy_fn, sr), target))
+        base = []
+        for fn in (shapely_fn, numpy_fn):
+            t = time.perf_counter()
+            fn()
+            slow = time.perf_counter() - t > 1.0
+            base.append(median_ms(fn, min(runs, 3) if slow else runs))
+        rows.append((name, one, allc, base[0], base[1], target))
 
     # IoU ------------------------------------------------------------------------------------------
     for n, m, target in ((512, 30, "≤ 0.3"), (2000, 2000, "≤ 20")):
@@ -272,9 +307,8 @@ def main() -> None:
         ref = shapely_iou_bev(a, b)
         np.testing.assert_allclose(iou_bev(a, b), ref, atol=1e-6)
         np.testing.assert_allclose(numpy_iou_bev(a, b), ref, atol=1e-6)
-        slow = 3 if n * m > 1e6 else None
         add(f"iou_bev {n}×{m}", lambda a=a, b=b: iou_bev(a, b), lambda a=a, b=b: shapely_iou_bev(a, b),
-            lambda a=a, b=b: numpy_iou_bev(a, b), target, slow)
+            lambda a=a, b=b: numpy_iou_bev(a, b), target)
     a, _ = proposals(rng, gt, 512)
     b = np.concatenate([gt, gt_boxes(rng, 5)])
     np.testing.assert_allclose(iou_3d(a, b), shapely_iou_3d(a, b), atol=1e-6)
@@ -285,12 +319,13 @@ def main() -> None:
         boxes, scores = proposals(rng, gt, n)
         ours = nms_bev(boxes, scores, thr, post_max_size=post)
         ref = greedy_nms(numpy_iou_bev, boxes, scores, thr, n, post)
-        ref_s = greedy_nms(shapely_iou_bev, boxes, scores, thr, n, post)
+        ref_s = shapely_nms(boxes, scores, thr, n, post)
         if not (np.array_equal(ours, ref) and np.array_equal(ours, ref_s)):
             raise SystemExit(f"nms {n}->{post}: ours and the baselines disagree")
-        add(f"nms_bev {n}→{post} @ {thr}", lambda b=boxes, s=scores, t=thr, p=post: nms_bev(b, s, t, post_max_size=p),
-            lambda b=boxes, s=scores, t=thr, p=post, n=n: greedy_nms(shapely_iou_bev, b, s, t, n, p),
-            lambda b=boxes, s=scores, t=thr, p=post, n=n: greedy_nms(numpy_iou_bev, b, s, t, n, p), target, 3)
+        add(f"nms_bev {n}→{post} @ {thr}",
+            lambda b=boxes, s=scores, t=thr, p=post: nms_bev(b, s, t, post_max_size=p),
+            lambda b=boxes, s=scores, t=thr, p=post, n=n: shapely_nms(b, s, t, n, p),
+            lambda b=boxes, s=scores, t=thr, p=post, n=n: greedy_nms(numpy_iou_bev, b, s, t, n, p), target)
 
     # points in boxes ------------------------------------------------------------------------------
     pts = scene_points(rng, gt)
@@ -302,10 +337,11 @@ def main() -> None:
             raise SystemExit(f"points_in_boxes 120k×{m}: ours and the numpy baseline disagree")
         add(f"points_in_boxes 120k×{m}", lambda b=boxes: points_in_boxes(pts, b),
             lambda b=boxes: shapely_points_in_boxes(pts, b), lambda b=boxes: numpy_points_in_boxes(pts, b),
-            target, 3)
+            target)
 
     cores = numba.config.NUMBA_NUM_THREADS
-    print(f"median of {runs} runs (baselines ≥ 3), milliseconds; all cores = {cores} numba threads\n")
+    print(f"median of {runs} runs (baselines slower than 1 s: 3 runs), milliseconds; "
+          f"all cores = {cores} numba threads\n")
     print(f"| op | ours (1 thread) | ours ({cores} threads) | shapely | numpy | target (all cores) |")
     print("|---|---:|---:|---:|---:|---:|")
     for name, one, allc, shp, npy, target in rows:
