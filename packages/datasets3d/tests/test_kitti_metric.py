@@ -697,3 +697,25 @@ def test_cli_reports_errors(tmp_path):
     gt_dir, dt_dir, _ = write_frames(tmp_path, [labels(g) for g in gts], [labels(d) for d in dts])
     assert main([str(gt_dir), str(dt_dir), "--classes", "Car,Bus"]) == 2
     assert main([str(gt_dir), str(dt_dir), "--classes", "Car"]) == 0
+
+
+def test_bad_geometry_is_named():
+    gts, dts = perfect(4, frames=2)
+    dts[1][1]["dimensions"] = [1.5, -1.6, 3.9]
+    with pytest.raises(ValueError, match=r"dt_frames\[1\]\.dimensions: expected finite values and sizes"):
+        run(gts, dts)
+    dts[1][1]["dimensions"] = [1.5, 1.6, 3.9]
+    gts[0][0]["location"] = [float("nan"), 1.6, 20.0]
+    with pytest.raises(ValueError, match=r"gt_frames\[0\]\.location: expected finite values"):
+        run(gts, dts)
+    # DontCare labels carry -1 sizes by convention: accepted
+    gts[0][0] = dict(obj("DontCare", 0), truncated=-1.0, occluded=-1, alpha=-10.0)
+    run(gts, dts)
+
+
+def test_one_id_string_is_not_taken_for_a_file(tmp_path):
+    gts, dts = perfect(3, frames=1)
+    gt_dir, dt_dir, _ = write_frames(tmp_path, [labels(g) for g in gts], [labels(d) for d in dts])
+    with pytest.raises(ValueError, match="one id goes in a list"):
+        evaluate(gt_dir, dt_dir, frame_ids="000000")
+    assert evaluate(gt_dir, dt_dir, frame_ids=["000000"])["Car"]["3d"]["R40"]["easy"] > 0

@@ -200,6 +200,8 @@ def evaluate_labels(
 
     k = _kernels()
     gt, dt = _Flat(gt_frames), _Flat(dt_frames)
+    _check_values(gt, "gt_frames", gt.exact_names != "DontCare")
+    _check_values(dt, "dt_frames", np.ones(len(dt.names), dtype=bool))
     n_gt = np.diff(gt.off)
     n_dt = np.diff(dt.off)
     blk = np.zeros(len(gt_frames) + 1, dtype=np.int64)
@@ -253,6 +255,23 @@ def evaluate_labels(
         for cls in classes:
             out[cls]["loose"] = results["loose"][cls]
     return out
+
+
+def _check_values(flat: _Flat, name: str, sized: np.ndarray) -> None:
+    """Finite geometry everywhere, non-negative sizes where the object is not DontCare (whose
+    label has -1 sizes by convention): the overlaps are meaningless otherwise."""
+    lab = flat.labels
+    for field, values in (("bbox", lab.bbox), ("location", lab.location), ("dimensions", lab.dimensions),
+                          ("rotation_y", lab.rotation_y[:, None])):
+        bad = ~np.isfinite(values).all(axis=1)
+        if field == "dimensions":
+            bad |= sized & (values < 0).any(axis=1)
+        if bad.any():
+            row = int(np.nonzero(bad)[0][0])
+            f = int(np.searchsorted(flat.off, row, side="right") - 1)
+            what = "finite values" + (" and sizes >= 0" if field == "dimensions" else "")
+            raise ValueError(f"{name}[{f}].{field}: expected {what}, got {values[row].tolist()} "
+                             f"for object {row - int(flat.off[f])} ({lab.type[row]})")
 
 
 def _one_curve(k, ov, blk, gt, dt, gi, gi_off, di, di_off, ign_gt, ign_dt, scores, dc_boxes, dc_off,
@@ -366,6 +385,9 @@ def evaluate(
         if not ids:
             raise ValueError(f"gt_label_dir: expected label files <id>.txt in {gt_label_dir}, found none")
     elif isinstance(frame_ids, (str, PathLike)):
+        if not Path(frame_ids).is_file():
+            raise ValueError(f"frame_ids: expected ids or the path of an ImageSets file, got "
+                             f"{str(frame_ids)!r}, which is no file (one id goes in a list)")
         ids = read_frame_ids(frame_ids)
     else:
         ids = _normalise_ids(frame_ids)
