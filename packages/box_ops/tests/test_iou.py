@@ -506,3 +506,20 @@ def test_cuda_empty_inputs():
     assert iou_bev_aligned(e, e).shape == (0,)
     assert iou_2d(torch.zeros((0, 4), device="cuda"), torch.zeros((2, 4), device="cuda") + torch.tensor(
         [0.0, 0, 1, 1], device="cuda")).shape == (0, 2)
+
+
+def test_iou_and_nms_use_neither_numba_cuda_nor_torch_for_numpy_inputs():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from apro3d.box_ops import iou_bev, iou_3d, iou_2d, nms_bev, multiclass_nms\n"
+        "b = np.array([[0, 0, 0, 1, 1, 1, 0.0]])\n"
+        "iou_bev(b, b); iou_3d(b, b); iou_2d(np.array([[0, 0, 1, 1.0]]), np.array([[0, 0, 1, 1.0]]))\n"
+        "nms_bev(b, np.ones(1), 0.5); multiclass_nms(b, np.ones(1), np.zeros(1, np.int64), 0.5)\n"
+        "print(sorted(m for m in ('numba.cuda', 'torch') if m in sys.modules))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == "[]"
