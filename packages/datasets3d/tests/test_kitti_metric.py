@@ -719,3 +719,51 @@ def test_one_id_string_is_not_taken_for_a_file(tmp_path):
     with pytest.raises(ValueError, match="one id goes in a list"):
         evaluate(gt_dir, dt_dir, frame_ids="000000")
     assert evaluate(gt_dir, dt_dir, frame_ids=["000000"])["Car"]["3d"]["R40"]["easy"] > 0
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n_gt=st.integers(0, 6), n_dt=st.integers(0, 6),
+       spread=st.sampled_from([0.3, 1.0, 4.0]))
+def test_overlap_kernel_matches_shapely(seed, n_gt, n_dt, spread):
+    from apro3d.datasets3d.kitti.metric import _Flat, _kernels
+
+    rng = np.random.default_rng(seed)
+
+    def boxes(n):
+        out = []
+        for _ in range(n):
+            x, y = rng.uniform(0, 50, 2)
+            out.append(dict(type="Car", truncated=0.0, occluded=0, alpha=0.0,
+                            bbox=[x, y, x + rng.uniform(1, 30), y + rng.uniform(1, 30)],
+                            dimensions=list(rng.uniform(0.5, 4.0, 3)),
+                            location=[rng.normal(0, spread), rng.normal(1.5, 0.5), rng.normal(10, spread)],
+                            rotation_y=float(rng.uniform(-4, 4)), score=0.5))
+        return labels(out)
+
+    gt, dt = boxes(n_gt), boxes(n_dt)
+    g, d = _Flat([gt]), _Flat([dt])
+    blk = np.array([0, n_gt * n_dt], dtype=np.int64)
+    out = [np.zeros(n_gt * n_dt) for _ in range(3)]
+    _kernels().frame_overlaps(g.labels.bbox, g.box, g.off, d.labels.bbox, d.box, d.off, blk, *out)
+    for ours, want in zip(out, oracle_overlaps(dt, gt), strict=True):
+        np.testing.assert_allclose(ours.reshape(n_dt, n_gt), want, atol=1e-9)
+
+
+@pytest.mark.parametrize("ry", [0.0, 0.3, math.pi / 2, -math.pi, 2.5])
+def test_overlap_kernel_degenerate_cases(ry):
+    from apro3d.datasets3d.kitti.metric import _Flat, _kernels
+
+    base = dict(type="Car", truncated=0.0, occluded=0, alpha=0.0, bbox=[0.0, 0.0, 10.0, 10.0],
+                dimensions=[1.5, 1.6, 3.9], location=[1.0, 1.6, 10.0], rotation_y=ry, score=0.5)
+    c, s = math.cos(ry), math.sin(ry)
+    # identical; inside (half length, same centre); touching end to end along the length axis
+    variants = [base, dict(base, dimensions=[1.5, 1.6, 1.95]),
+                dict(base, location=[1.0 + 3.9 * c, 1.6, 10.0 - 3.9 * s], bbox=[10.0, 0.0, 20.0, 10.0])]
+    g, d = _Flat([labels([base])]), _Flat([labels(variants)])
+    out = [np.zeros(3) for _ in range(3)]
+    _kernels().frame_overlaps(g.labels.bbox, g.box, g.off, d.labels.bbox, d.box, d.off,
+                              np.array([0, 3], dtype=np.int64), *out)
+    o2, ob, o3 = out
+    np.testing.assert_allclose([o2[0], ob[0], o3[0]], 1.0, atol=1e-12)
+    np.testing.assert_allclose([ob[1], o3[1]], 0.5, atol=1e-12)
+    np.testing.assert_allclose([o2[2], ob[2], o3[2]], 0.0, atol=1e-9)

@@ -8,6 +8,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from apro3d.box_ops import camera_to_lidar
 from apro3d.datasets3d.kitti.calibration import Calibration
@@ -181,3 +183,20 @@ def test_input_errors(tmp_path):
     (tmp_path / "file").write_text("")
     with pytest.raises(ValueError, match="out_dir"):
         write_results(tmp_path / "file", "000001", **ok)
+
+
+@settings(max_examples=40, deadline=None)
+@given(x=st.floats(-30, 30), y=st.floats(0.5, 2.5), z=st.floats(4, 70), l=st.floats(0.3, 12),
+       h=st.floats(0.5, 4), w=st.floats(0.3, 3), ry=st.floats(-math.pi, math.pi))
+def test_written_line_matches_devkit_geometry(kitti_samples, x, y, z, l, h, w, ry):
+    calib = Calibration.from_file(kitti_samples / "training" / "calib" / "000008.txt")
+    shape = (375, 1242)
+    tok = one_line(cam_box(x, y, z, l, h, w, ry), calib=calib, shape=shape)
+    vals = [float(t) for t in tok[3:]]
+    np.testing.assert_allclose(vals[5:8], [h, w, l], atol=1e-4)
+    np.testing.assert_allclose(vals[8:11], [x, y, z], atol=1e-4)
+    assert math.cos(vals[11] - ry) == pytest.approx(1.0, abs=1e-7)
+    assert math.cos(vals[0] - (ry - math.atan2(x, z))) == pytest.approx(1.0, abs=1e-7)
+    if min(z - (l + w) / 2, z - math.hypot(l, w) / 2) > 0.1:  # wholly in front: the devkit's box
+        np.testing.assert_allclose(vals[1:5], _devkit_box2d([x, y, z], [h, w, l], ry, calib.P2, shape),
+                                   atol=1e-3)
