@@ -1,0 +1,216 @@
+"""``apro3d`` — the command line: demo, train, eval, predict, visualize, convert.
+
+Every user error (missing folder, unknown config key, wrong checkpoint, malformed points file) ends
+in one line ``apro3d: error: ...`` on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+class UserError(Exception):
+    pass
+
+
+def _write_json(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(data, fh, indent=2)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------------------
+def cmd_train(args) -> int:
+    from .config import save_yaml
+    from .experiment import load_config
+    from .training import train
+
+    cfg = load_config(args.config, args.set)
+    out = Path(args.out or Path("out") / Path(args.config).stem)
+    out.mkdir(parents=True, exist_ok=True)
+    save_yaml(cfg, out / "config.yaml")
+    summary = train(cfg, out, resume=args.resume)
+    print(f"trained {summary['global_step']} steps in {summary['seconds']:.0f} s; "
+          f"checkpoint {out / 'last.pt'}, log {out / 'train_log.jsonl'}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .detector import Detector
+    from .evaluation import evaluate_split, format_table
+    from .experiment import load_config
+
+    detector = Detector.from_checkpoint(args.checkpoint)
+    if args.config:
+        cfg = load_config(args.config, args.set)
+        if cfg.model != detector.config.model:
+            raise UserError(f"{args.config}: its model section differs from the checkpoint's; "
+                            f"evaluate with the config the checkpoint was trained with")
+        detector.config = cfg
+    out = Path(args.out or Path(args.checkpoint).parent / f"eval_{args.split}")
+    results = evaluate_split(detector, args.split, out, stages=("final",))
+    print(format_table(results))
+    if args.save_json:
+        _write_json(Path(args.save_json), results["final"])
+        print(f"metrics written to {args.save_json}")
+    print(f"result files in {out / 'final'}")
+    return 0
+
+
+def _read_points(path: Path, num_features: int):
+    import numpy as np
+
+    if not path.is_file():
+        raise UserError(f"points file not found: {path}")
+    size = path.stat().st_size
+    if size == 0 or size % (4 * num_features):
+        raise UserError(f"{path}: expected float32 points with {num_features} values each "
+                        f"({4 * num_features} bytes per point), got {size} bytes")
+    return np.fromfile(path, dtype="<f4").reshape(-1, num_features)
+
+
+def cmd_predict(args) -> int:
+    import numpy as np
+
+    from .detector import Detector
+
+    detector = Detector.from_checkpoint(args.checkpoint)
+    points = _read_points(Path(args.points), detector.config.model.rpn.num_point_features)
+    calib = None
+    if args.calib:
+        from apro3d.datasets3d.kitti.calibration import Calibration
+
+        calib = Calibration.from_file(args.calib)
+        shape = tuple(args.image_shape)
+        points = points[calib.fov_mask(points, shape)]
+    dets = detector.predict(points)
+    out = Path(args.out or "out/predict")
+    out.mkdir(parents=True, exist_ok=True)
+    stem = Path(args.points).stem
+    _write_json(out / f"{stem}.json", {"frame": stem, "detections": dets.to_json()})
+    written = [out / f"{stem}.json"]
+    if calib is not None:
+        from apro3d.datasets3d.kitti.writer import write_results
+
+        written.append(write_results(out, stem, dets.boxes, dets.scores, dets.names, calib, tuple(args.image_shape)))
+    if args.render:
+        from .render import render_bev, render_glb
+
+        pcr = detector.config.model.rpn.voxelizer.point_cloud_range
+        written.append(render_bev(out / f"{stem}_bev.png", points, pred_boxes=dets.boxes, pred_scores=dets.scores,
+                                  extent=(pcr[0], pcr[1], pcr[3], pcr[4])))
+        written.append(render_glb(out / f"{stem}.glb", points, pred_boxes=dets.boxes))
+    print(f"{len(dets)} detections ({', '.join(f'{n}: {c}' for n, c in zip(*np.unique(dets.names, return_counts=True), strict=True)) or 'none'})")
+    for w in written:
+        print(f"  {w}")
+    return 0
+
+
+def cmd_convert(args) -> int:
+    from .convert import convert_checkpoint
+
+    out = convert_checkpoint(args.source, Path(args.checkpoint), Path(args.output), config=args.config)
+    print(f"converted checkpoint written to {out}")
+    return 0
+
+
+def cmd_visualize(args) -> int:
+    from .attention_figure import render_attention
+
+    paths = render_attention(Path(args.checkpoint), args.frame, Path(args.out or "out/attention"),
+                             split=args.split, num_rois=args.rois, channels=args.channels)
+    for p in paths:
+        print(f"  {p}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    run_demo(Path(args.out), minutes=args.minutes)
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="apro3d", description="APRO3D-Net: train, evaluate and run "
+                                     "two-stage 3D object detectors on LiDAR point clouds.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demo", help="train SECOND + RFE on the synthetic world for a CPU budget, evaluate, draw")
+    p.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
+    p.add_argument("--minutes", type=float, default=8.0, help="training budget in minutes (default: 8)")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("train", help="train a config (works under torchrun for several GPUs/nodes)")
+    p.add_argument("config")
+    p.add_argument("--out")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a checkpoint on a split with the KITTI metric")
+    p.add_argument("config", nargs="?", help="optional config (defaults to the checkpoint's own)")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--split", default="val")
+    p.add_argument("--out")
+    p.add_argument("--save-json")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("predict", help="detect objects in one point-cloud file (.bin float32)")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("points")
+    p.add_argument("--calib", help="KITTI calib file: FOV crop and KITTI result lines")
+    p.add_argument("--image-shape", type=int, nargs=2, default=(375, 1242), metavar=("H", "W"))
+    p.add_argument("--out")
+    p.add_argument("--render", action="store_true", help="also write a BEV PNG and a .glb scene")
+    p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("visualize", help="figures; 'attention': the paper's Fig. 4")
+    p.add_argument("what", choices=["attention"])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--frame", required=True, help="frame id of the config's val split (e.g. 000123)")
+    p.add_argument("--split", default="val")
+    p.add_argument("--rois", type=int, default=4)
+    p.add_argument("--channels", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--out")
+    p.set_defaults(func=cmd_visualize)
+
+    p = sub.add_parser("convert", help="convert an official / OpenPCDet checkpoint")
+    p.add_argument("--from", dest="source", required=True, choices=["apro3d-official", "openpcdet"])
+    p.add_argument("--config", required=True, help="the apro3d config describing the model")
+    p.add_argument("checkpoint")
+    p.add_argument("output")
+    p.set_defaults(func=cmd_convert)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from .checkpoint import CheckpointError
+    from .config import ConfigError
+
+    try:
+        return args.func(args)
+    except (UserError, ConfigError, CheckpointError, ValueError, FileNotFoundError) as exc:
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"apro3d: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("apro3d: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

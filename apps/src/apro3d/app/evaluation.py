@@ -1,0 +1,71 @@
+"""Run a detector over a split, write KITTI result files, score them with the official metric."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import torch
+
+from apro3d.datasets3d.batching import collate_frames
+from apro3d.datasets3d.kitti.metric import evaluate
+from apro3d.datasets3d.kitti.writer import write_results
+
+from .detector import Detector, FrameDetections
+from .experiment import open_split
+
+__all__ = ["predict_split", "evaluate_split", "format_table", "STAGES"]
+
+#: which detections to score: the full model, or its first stage alone
+STAGES: dict[str, Callable[[Detector, torch.Tensor, int], list[FrameDetections]]] = {
+    "final": Detector.predict_points,
+    "first_stage": Detector.predict_first_stage,
+}
+
+
+def predict_split(detector: Detector, split: str, out_dirs: dict[str, Path], *, batch_size: int = 2,
+                  progress: Callable[[int, int], None] | None = None) -> list[str]:
+    """Write one KITTI result file per frame of ``split`` for each stage named in ``out_dirs``."""
+    cfg = detector.config
+    dataset = open_split(cfg.data, split, cfg.model.rpn.voxelizer.point_cloud_range)
+    for stage, folder in out_dirs.items():
+        if stage not in STAGES:
+            raise ValueError(f"out_dirs: unknown stage {stage!r}, expected one of {sorted(STAGES)}")
+        Path(folder).mkdir(parents=True, exist_ok=True)
+    device = next(detector.model.parameters()).device
+    ids = []
+    for start in range(0, len(dataset), batch_size):
+        frames = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
+        batch = collate_frames(frames).to(device)
+        points = batch.points_with_batch_index()
+        for stage, folder in out_dirs.items():
+            dets = STAGES[stage](detector, points, batch.batch_size)
+            for frame, det in zip(frames, dets, strict=True):
+                write_results(folder, frame.frame_id, det.boxes, det.scores, det.names, frame.calib,
+                              frame.image_shape)
+        ids.extend(f.frame_id for f in frames)
+        if progress is not None:
+            progress(len(ids), len(dataset))
+    return ids
+
+
+def evaluate_split(detector: Detector, split: str, out_dir: str | os.PathLike,
+                   stages: Sequence[str] = ("final",), *, batch_size: int = 2) -> dict[str, dict]:
+    """Metrics per stage (``{stage: evaluate(...) dict}``); result files under ``out_dir/<stage>``."""
+    out_dir = Path(out_dir)
+    dirs = {s: out_dir / s for s in stages}
+    ids = predict_split(detector, split, dirs, batch_size=batch_size)
+    label_dir = Path(detector.config.data.root).expanduser() / "training" / "label_2"
+    classes = [c for c in detector.class_names if c in ("Car", "Pedestrian", "Cyclist")]
+    return {s: evaluate(label_dir, d, ids, classes=classes) for s, d in dirs.items()}
+
+
+def format_table(results: dict[str, dict], metric: str = "3d", recall: str = "R40") -> str:
+    """A Markdown table: one row per (stage, class), Easy / Moderate / Hard AP."""
+    lines = [f"| model | class | {metric} AP {recall} easy | moderate | hard |", "|---|---|---|---|---|"]
+    for stage, res in results.items():
+        for cls, per in res.items():
+            ap = per[metric][recall]
+            lines.append(f"| {stage} | {cls} | {ap['easy']:.2f} | {ap['moderate']:.2f} | {ap['hard']:.2f} |")
+    return "\n".join(lines)

@@ -1,0 +1,226 @@
+"""The application's configuration tree and the builders that turn it into data and models.
+
+Components are chosen from explicit name -> builder tables (``ARCHITECTURES``, ``DATASETS``), never
+from a registry filled by import side effects. Every leaf config is the owning package's own frozen
+dataclass (``SECONDConfig``, ``RoiFeatureEncoderConfig``, ...), so a YAML key means exactly what the
+package documents.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from apro3d.roi_refiners.postprocess import PostProcessConfig as RefinedPostProcessConfig
+from apro3d.roi_refiners.roi_feature_encoder import RoiFeatureEncoderConfig
+from apro3d.voxel_backbones.second import SECONDConfig
+
+from .config import ConfigError, apply_overrides, build, load_yaml
+from .optim import OptimConfig
+from .trainer import TrainConfig
+
+__all__ = [
+    "AugmentConfig", "SyntheticDataConfig", "DataConfig", "ModelConfig", "AppConfig",
+    "load_config", "build_model", "TrainingFrames", "collate_for_model", "model_loss", "ARCHITECTURES",
+]
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Training-time augmentation (OpenPCDet's KITTI recipe by default)."""
+
+    gt_sampling: Mapping[str, int] = field(default_factory=dict)  # class -> objects per frame; {} = off
+    gt_min_points: int = 5
+    flip_x: bool = True
+    rotation: tuple[float, float] | None = (-0.78539816, 0.78539816)
+    scaling: tuple[float, float] | None = (0.95, 1.05)
+
+
+@dataclass(frozen=True)
+class SyntheticDataConfig:
+    """How to generate the synthetic world when its folder does not exist yet."""
+
+    frames: int = 120
+    val_frames: int = 24
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    kind: Literal["kitti", "synthetic"]
+    root: str  # relative paths are relative to the working directory
+    classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
+    train_split: str = "train"
+    val_split: str = "val"
+    fov_only: bool = True
+    image_shapes: str | None = None  # KITTI without image_2: a JSON of image sizes (see datasets3d)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    synthetic: SyntheticDataConfig | None = None
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    architecture: Literal["second", "apro3d"]
+    rpn: SECONDConfig
+    refiner: RoiFeatureEncoderConfig | None = None
+    refined_post_processing: RefinedPostProcessConfig = field(default_factory=RefinedPostProcessConfig)
+
+    def __post_init__(self) -> None:
+        if self.architecture == "apro3d" and self.refiner is None:
+            raise ValueError("refiner: architecture 'apro3d' needs a refiner config")
+        if self.architecture == "second" and self.refiner is not None:
+            raise ValueError("refiner: architecture 'second' has no refiner; remove the key")
+
+
+@dataclass(frozen=True)
+class AppConfig:
+    data: DataConfig
+    model: ModelConfig
+    train: TrainConfig = field(default_factory=TrainConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def __post_init__(self) -> None:
+        names = self.model.rpn.class_names
+        if tuple(names) != tuple(self.data.classes):
+            raise ValueError(f"model.rpn.head.classes {list(names)} must equal data.classes "
+                             f"{list(self.data.classes)} (same order: labels are indices into it)")
+        if self.model.refiner is not None and self.model.refiner.num_classes != len(names):
+            raise ValueError(f"model.refiner.num_classes: expected {len(names)} like data.classes, "
+                             f"got {self.model.refiner.num_classes}")
+
+
+def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> AppConfig:
+    """Read a YAML config (one ``_base_`` level), apply ``key=value`` overrides, validate strictly."""
+    data = apply_overrides(load_yaml(path), overrides)
+    try:
+        return build(AppConfig, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------------
+# models
+
+
+def _build_second(cfg: ModelConfig) -> nn.Module:
+    from apro3d.voxel_backbones.second_detector import SECONDDetector
+
+    return SECONDDetector(cfg.rpn)
+
+
+def _build_apro3d(cfg: ModelConfig) -> nn.Module:
+    from apro3d.roi_refiners.roi_feature_encoder import RoiFeatureEncoder
+    from apro3d.voxel_backbones.second import SECONDRPN
+
+    from .two_stage import TwoStageDetector
+
+    return TwoStageDetector(SECONDRPN(cfg.rpn), RoiFeatureEncoder(cfg.refiner), cfg.refined_post_processing)
+
+
+#: architecture name -> builder
+ARCHITECTURES = {"second": _build_second, "apro3d": _build_apro3d}
+
+
+def build_model(cfg: ModelConfig) -> nn.Module:
+    return ARCHITECTURES[cfg.architecture](cfg)
+
+
+def model_loss(model: nn.Module, batch) -> dict[str, Tensor]:
+    """The training losses of either architecture for a ``FrameBatch``."""
+    points, gt = batch.points_with_batch_index(), batch.ground_truth()
+    out = model(points, batch.batch_size, gt)
+    if not out.losses:
+        raise RuntimeError("the model returned no losses in training mode")
+    return dict(out.losses)
+
+
+def collate_for_model(samples, device: torch.device):
+    from apro3d.datasets3d.batching import collate_frames
+
+    return collate_frames(samples).to(device)
+
+
+# --------------------------------------------------------------------------------------------------
+# data
+
+
+def dataset_root(cfg: DataConfig) -> Path:
+    return Path(os.path.expanduser(cfg.root))
+
+
+def ensure_synthetic(cfg: DataConfig, *, log=print) -> Path:
+    """Generate the synthetic dataset if its folder is absent (kind 'synthetic' only)."""
+    root = dataset_root(cfg)
+    if cfg.kind != "synthetic" or (root / "training").is_dir():
+        return root
+    from apro3d.datasets3d.synthetic import generate_dataset
+
+    syn = cfg.synthetic or SyntheticDataConfig()
+    log(f"generating the synthetic dataset ({syn.frames} frames, {syn.val_frames} for val, seed {syn.seed}) "
+        f"in {root} ...")
+    generate_dataset(root, syn.frames, seed=syn.seed, val_frames=syn.val_frames)
+    return root
+
+
+def open_split(cfg: DataConfig, split: str, point_cloud_range: Sequence[float] | None):
+    """A ``KittiDataset`` over one split of the configured folder (synthetic data is KITTI-format)."""
+    from apro3d.datasets3d.kitti.dataset import KittiDataset
+
+    root = dataset_root(cfg)
+    if not root.is_dir():
+        raise ValueError(f"data.root: dataset folder {root} does not exist")
+    shapes: Any = cfg.image_shapes
+    if shapes is None and (root / "image_shapes.json").is_file():
+        shapes = root / "image_shapes.json"
+    return KittiDataset(root, split=split, classes=cfg.classes, fov_only=cfg.fov_only,
+                        image_shapes=shapes, point_cloud_range=point_cloud_range)
+
+
+class TrainingFrames:
+    """The trainer's dataset: frames of the train split, augmented with the per-sample generator."""
+
+    def __init__(self, cfg: AppConfig) -> None:
+        from apro3d.datasets3d.augment import (
+            Compose,
+            GTSampler,
+            RandomFlipX,
+            RandomRotation,
+            RandomScaling,
+            build_gt_database,
+        )
+
+        data = cfg.data
+        self.range = tuple(cfg.model.rpn.voxelizer.point_cloud_range)
+        # no range crop before augmentation: rotation and scaling move points in and out of it
+        self.source = open_split(data, data.train_split, None)
+        steps = []
+        aug = data.augment
+        if aug.gt_sampling:
+            database = build_gt_database(self.source, classes=list(aug.gt_sampling))
+            steps.append(GTSampler(database, list(aug.gt_sampling), dict(aug.gt_sampling),
+                                   min_points=aug.gt_min_points))
+        if aug.flip_x:
+            steps.append(RandomFlipX())
+        if aug.rotation is not None:
+            steps.append(RandomRotation(aug.rotation))
+        if aug.scaling is not None:
+            steps.append(RandomScaling(aug.scaling))
+        self.augmentation = Compose(steps) if steps else None
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def get(self, index: int, rng: np.random.Generator):
+        from apro3d.datasets3d.cropping import crop_to_range
+
+        frame = self.source[index]
+        if self.augmentation is not None:
+            frame = self.augmentation(frame, rng)
+        return crop_to_range(frame, self.range)

@@ -1,0 +1,64 @@
+# APRO3D-Net (SECOND + ROI Feature Encoder) on the synthetic world, CPU-sized: the paper's refiner
+# with a quarter of the pooled points (F4 16, F3 32, F1 64), 2 repetitions and 64 sampled ROIs per frame.
+_base_: second.yaml
+model:
+  architecture: apro3d
+  refiner:
+    num_classes: 3
+    sources:
+    - name: x_conv4
+      channels: 64
+      num_points: 16
+    - name: x_conv3
+      channels: 64
+      num_points: 32
+    - name: x_conv1
+      channels: 16
+      num_points: 64
+    pool_extra_width: [0.5, 0.5, 0.5]
+    detach_pooled_features: true
+    attention_dim: 128
+    hidden_dim: 256
+    attention: vector
+    heads: 4
+    position_encoding: center_and_vertices
+    scheme: sequential
+    repetitions: 2
+    depth: 4
+    max_drop_path: 0.3
+    shared_fc: [256, 256]
+    cls_fc: [256, 256]
+    reg_fc: [256, 256]
+    dropout: 0.3
+    targets:
+      rois_per_frame: 64
+      fg_ratio: 0.5
+      fg_iou: 0.55
+      bg_iou: 0.25
+      bg_iou_lo: 0.1
+      hard_bg_ratio: 0.8
+      cls_fg_iou: 0.75
+      cls_bg_iou: 0.25
+      reg_fg_iou: 0.55
+      add_gt_to_candidates: true
+    loss:
+      cls_weight: 1.0
+      reg_weight: 1.0
+      corner_weight: 1.0
+      code_weights: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+      smooth_l1_beta: 0.1111111111111111
+      corner_loss: true
+    auxiliary:
+      sources: [[x_conv3, 64], [x_conv4, 64]]
+      unified_dim: 64
+      hidden: 128
+      gt_extra_width: [0.2, 0.2, 0.2]
+      mean_sizes: [[3.9, 1.6, 1.56], [0.8, 0.6, 1.73], [1.76, 0.6, 1.73]]
+      cls_weight: 1.0
+      part_weight: 1.0
+      center_weight: 1.0
+      focal_alpha: 0.25
+      focal_gamma: 2.0
+      smooth_l1_beta: 0.1111111111111111
+optim:
+  lr: 0.003
