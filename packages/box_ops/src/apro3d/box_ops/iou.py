@@ -106,9 +106,11 @@ def _aligned(a: Any, b: Any, use_z: bool) -> Any:
         return out
     from . import _iou_cpu
 
-    out = np.zeros((n,), dtype=dtype)
-    _iou_cpu.iou_aligned(_cpu_view(a, dtype), _cpu_view(b, dtype), out, use_z)
-    return _wrap(out, a)
+    # float64 in and out whatever the dtype: one compiled signature, and the cast of an (N,)
+    # result is free.
+    out = np.zeros((n,), dtype=np.float64)
+    _iou_cpu.iou_aligned(_cpu_view(a, np.float64), _cpu_view(b, np.float64), out, use_z)
+    return _wrap(out.astype(dtype, copy=False), a)
 
 
 def iou_bev(a: Any, b: Any) -> Any:
@@ -174,7 +176,8 @@ def iou_2d(a: Any, b: Any) -> Any:
         return out
     from . import _iou_cpu
 
-    out = np.zeros((n, m), dtype=dtype)
+    # One compiled signature (float64); image-box matrices are small, so the final cast is cheap.
+    out = np.zeros((n, m), dtype=np.float64)
     if n and m:
-        _iou_cpu.iou_2d_matrix(_cpu_view(a, dtype), _cpu_view(b, dtype), out)
-    return _wrap(out, a)
+        _iou_cpu.iou_2d_matrix(_cpu_view(a, np.float64), _cpu_view(b, np.float64), out)
+    return _wrap(out.astype(dtype, copy=False), a)

@@ -68,7 +68,9 @@ def _nms_sorted(sorted_boxes: Any, iou_threshold: float, max_keep: int) -> Any:
     from . import _iou_cpu
 
     np_boxes = sorted_boxes.detach().numpy() if is_torch(sorted_boxes) else sorted_boxes
-    keep = _iou_cpu.nms_sorted(np.ascontiguousarray(np_boxes), iou_threshold, max_keep)
+    # float64 (exact widening of float32): the kernel computes in float64 anyway, and one
+    # compiled signature keeps the first call cheap.
+    keep = _iou_cpu.nms_sorted(np.ascontiguousarray(np_boxes, dtype=np.float64), iou_threshold, max_keep)
     if is_torch(sorted_boxes):
         import torch
 
