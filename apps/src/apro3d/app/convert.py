@@ -1,0 +1,77 @@
+"""``apro3d convert``: official APRO3D-Net / OpenPCDet checkpoints -> apro3d checkpoints.
+
+The packages own the key mappings (``apro3d.voxel_backbones.convert.from_openpcdet`` for the RPN,
+spconv 1.x weight layout included; ``apro3d.roi_refiners.convert.from_apro3d_official`` for the RFE
+and its auxiliary point head); this module only splits a whole-model state dict between them and
+loads the result strictly into the model that an apro3d config describes.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from .checkpoint import save_checkpoint
+from .config import to_dict
+from .experiment import AppConfig, build_model, load_config
+
+__all__ = ["convert_state_dict", "convert_checkpoint", "SOURCES"]
+
+SOURCES = ("apro3d-official", "openpcdet")
+_SECOND_STAGE = ("roi_head.", "point_head.")
+
+
+def convert_state_dict(source: str, state_dict: Mapping[str, Tensor], cfg: AppConfig) -> dict[str, Tensor]:
+    """An official whole-model ``model_state`` -> the state dict of ``build_model(cfg.model)``."""
+    from apro3d.voxel_backbones.convert import from_openpcdet
+
+    if source not in SOURCES:
+        raise ValueError(f"source: expected one of {SOURCES}, got {source!r}")
+    arch = cfg.model.architecture
+    has_second_stage = any(k.startswith(_SECOND_STAGE) for k in state_dict)
+    if arch == "apro3d":
+        if not has_second_stage:
+            raise ValueError("state_dict: the config describes SECOND + RFE but the checkpoint has no "
+                             "roi_head.* keys (is it a single-stage SECOND checkpoint?)")
+        from apro3d.roi_refiners.convert import from_apro3d_official
+
+        rpn = from_openpcdet(state_dict, skip_prefixes=_SECOND_STAGE)
+        out = {f"rpn.{k}": v for k, v in rpn.items()}
+        out.update({f"refiner.{k}": v for k, v in from_apro3d_official(state_dict).items()})
+        return out
+    if has_second_stage:
+        raise ValueError("state_dict: the config describes SECOND alone but the checkpoint has a second stage "
+                         "(roi_head.*); use an apro3d config")
+    return {f"rpn.{k}": v for k, v in from_openpcdet(state_dict).items()}
+
+
+def _load_strict(model: torch.nn.Module, state: Mapping[str, Tensor]) -> None:
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = sorted(k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape))
+    if missing or unexpected or shapes:
+        raise ValueError(f"checkpoint does not fit the config's model: {len(missing)} missing "
+                         f"{missing[:5]}, {len(unexpected)} unexpected {unexpected[:5]}, "
+                         f"{len(shapes)} of another shape {shapes[:5]}")
+    model.load_state_dict(state, strict=True)
+
+
+def convert_checkpoint(source: str, checkpoint: Path, output: Path, *, config: str | os.PathLike) -> Path:
+    if not Path(checkpoint).is_file():
+        raise ValueError(f"checkpoint not found: {checkpoint}")
+    cfg = load_config(config)
+    raw = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = raw.get("model_state", raw) if isinstance(raw, Mapping) else None
+    if not isinstance(state, Mapping) or not state or not all(isinstance(v, Tensor) for v in state.values()):
+        raise ValueError(f"{checkpoint}: expected an OpenPCDet checkpoint (a dict with 'model_state') or a "
+                         f"plain state dict")
+    model = build_model(cfg.model)
+    _load_strict(model, convert_state_dict(source, state, cfg))
+    save_checkpoint(output, {"architecture": cfg.model.architecture, "config": to_dict(cfg),
+                             "model": model.state_dict(), "converted_from": f"{source}:{Path(checkpoint).name}"})
+    return Path(output)
