@@ -73,13 +73,16 @@ def rect_inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py):
     px[0, 3] = tx + cx + sy
     py[0, 3] = ty + sx - cy
     n = 4
+    src = 0  # the buffer row holding the current polygon
     for side in range(4):
-        # side 0: x <= ahx, 1: -x <= ahx, 2: y <= ahy, 3: -y <= ahy; read row src, write row dst
-        src = side & 1
-        dst = 1 - src
+        # side 0: x <= ahx, 1: -x <= ahx, 2: y <= ahy, 3: -y <= ahy
         use_x = side < 2
         lim = ahx if use_x else ahy
-        sign = 1.0 if src == 0 else -1.0
+        sign = 1.0 if side % 2 == 0 else -1.0
+        # B (hence every polygon clipped from it) lies inside this half-plane: nothing to cut.
+        if sign * (tx if use_x else ty) + (ebx if use_x else eby) <= lim:
+            continue
+        dst = 1 - src
         m = 0
         ix = px[src, n - 1]
         iy = py[src, n - 1]
@@ -107,11 +110,11 @@ def rect_inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py):
         n = m
         if n < 3:
             return 0.0
-    # After four sides the clipped polygon is back in row 0.
+        src = dst
     acc = 0.0
     for k in range(n):
         kn = k + 1 if k + 1 < n else 0
-        acc += px[0, k] * py[0, kn] - px[0, kn] * py[0, k]
+        acc += px[src, k] * py[src, kn] - px[src, kn] * py[src, k]
     inter = 0.5 * abs(acc)
     if inter > area_a:
         inter = area_a
