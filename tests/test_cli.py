@@ -1,0 +1,136 @@
+"""End-to-end CLI smoke tests on a tiny synthetic dataset: train, resume, eval, predict, render,
+and one clear error line for each kind of bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from apro3d.app.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "synthetic" / "apro3d.yaml"
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    from apro3d.datasets3d.synthetic import LidarConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("tiny") / "synthetic"
+    generate_dataset(root, frames=4, seed=5, val_frames=2, lidar_config=LidarConfig.hdl64e(azimuth_step_deg=0.4))
+    return root
+
+
+def _overrides(root: Path) -> list[str]:
+    sets = [f"data.root={root}", "train.epochs=1", "train.batch_size=2", "train.progress=false",
+            "model.refiner.targets.rois_per_frame=16"]
+    return [x for s in sets for x in ("--set", s)]
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_data, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    assert main(["train", str(CONFIG), "--out", str(out), *_overrides(tiny_data)]) == 0
+    return out
+
+
+@pytest.mark.slow
+def test_train_writes_checkpoint_log_and_resolved_config(trained):
+    assert (trained / "last.pt").is_file() and (trained / "epoch_1.pt").is_file()
+    log = [json.loads(line) for line in (trained / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1]
+    assert np.isfinite(log[0]["loss"]) and "rpn.rpn_cls" in log[0]
+    assert "architecture: apro3d" in (trained / "config.yaml").read_text()
+
+
+@pytest.mark.slow
+def test_resume_continues_where_it_stopped(trained, tiny_data):
+    # the schedule is finished (1 epoch): resume with 2 epochs is a different schedule -> refused
+    code = main(["train", str(CONFIG), "--out", str(trained), "--resume", *_overrides(tiny_data),
+                 "--set", "train.epochs=2"])
+    assert code == 2
+    # same config: nothing left to do, the step count stays
+    assert main(["train", str(CONFIG), "--out", str(trained), "--resume", *_overrides(tiny_data)]) == 0
+    log = (trained / "train_log.jsonl").read_text().splitlines()
+    assert len(log) == 1
+
+
+@pytest.mark.slow
+def test_eval_and_predict_with_render(trained, tiny_data, tmp_path, capsys):
+    metrics = tmp_path / "m.json"
+    assert main(["eval", "--checkpoint", str(trained / "last.pt"), "--out", str(tmp_path / "ev"),
+                 "--save-json", str(metrics)]) == 0
+    res = json.loads(metrics.read_text())
+    assert set(res) == {"Car", "Pedestrian", "Cyclist"}
+    assert 0.0 <= res["Car"]["3d"]["R40"]["moderate"] <= 100.0
+    assert sorted(p.name for p in (tmp_path / "ev" / "final").iterdir()) == ["000002.txt", "000003.txt"]
+
+    bin_path = tiny_data / "training" / "velodyne" / "000002.bin"
+    calib = tiny_data / "training" / "calib" / "000002.txt"
+    out = tmp_path / "pred"
+    assert main(["predict", "--checkpoint", str(trained / "last.pt"), str(bin_path), "--calib", str(calib),
+                 "--out", str(out), "--render"]) == 0
+    data = json.loads((out / "000002.json").read_text())
+    assert data["frame"] == "000002" and isinstance(data["detections"], list)
+    assert (out / "000002.txt").is_file()
+    png = (out / "000002_bev.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    from PIL import Image
+
+    Image.open(out / "000002_bev.png").verify()
+    import trimesh
+
+    scene = trimesh.load(out / "000002.glb")
+    assert (out / "000002.glb").read_bytes()[:4] == b"glTF" and len(scene.geometry) >= 1
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith("apro3d: error: ")
+    return err[0]
+
+
+def test_missing_dataset_folder(tmp_path, capsys):
+    code = main(["train", str(ROOT / "configs" / "kitti" / "second.yaml"), "--out", str(tmp_path),
+                 "--set", f"data.root={tmp_path / 'nowhere'}"])
+    assert code == 2
+    assert "does not exist" in _error_line(capsys)
+
+
+def test_unknown_config_key(tmp_path, capsys):
+    assert main(["train", str(CONFIG), "--out", str(tmp_path), "--set", "train.epoch=3"]) == 2
+    assert "unknown key 'train.epoch'" in _error_line(capsys)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(f"_base_: {CONFIG.with_name('second.yaml')}\ntrain:\n  epochz: 1\n")
+    assert main(["train", str(bad), "--out", str(tmp_path)]) == 2
+    assert "epochz" in _error_line(capsys)
+
+
+def test_checkpoint_of_another_architecture(tmp_path, capsys):
+    from apro3d.app.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "x.pt", {"architecture": "apro3d", "model": {"nonsense": 1}, "config": {}})
+    assert main(["eval", "--checkpoint", str(tmp_path / "x.pt")]) == 2
+    _error_line(capsys)
+    (tmp_path / "junk.pt").write_bytes(b"\x00" * 10)
+    assert main(["predict", "--checkpoint", str(tmp_path / "junk.pt"), str(tmp_path / "junk.pt")]) == 2
+    assert "not a readable checkpoint" in _error_line(capsys)
+
+
+@pytest.mark.slow
+def test_points_file_of_wrong_size(trained, tmp_path, capsys):
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(b"\x00" * 18)
+    assert main(["predict", "--checkpoint", str(trained / "last.pt"), str(bad)]) == 2
+    assert "16 bytes per point" in _error_line(capsys)
+
+
+def test_console_script_and_module_entry_point():
+    out = subprocess.run([sys.executable, "-m", "apro3d.app", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "demo" in out.stdout and "convert" in out.stdout
