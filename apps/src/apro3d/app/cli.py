@@ -110,7 +110,9 @@ def cmd_predict(args) -> int:
         written.append(render_bev(out / f"{stem}_bev.png", points, pred_boxes=dets.boxes, pred_scores=dets.scores,
                                   extent=(pcr[0], pcr[1], pcr[3], pcr[4])))
         written.append(render_glb(out / f"{stem}.glb", points, pred_boxes=dets.boxes))
-    print(f"{len(dets)} detections ({', '.join(f'{n}: {c}' for n, c in zip(*np.unique(dets.names, return_counts=True), strict=True)) or 'none'})")
+    names, counts = np.unique(dets.names, return_counts=True)
+    summary = ", ".join(f"{n}: {c}" for n, c in zip(names, counts, strict=True)) or "none"
+    print(f"{len(dets)} detections ({summary})")
     for w in written:
         print(f"  {w}")
     return 0
