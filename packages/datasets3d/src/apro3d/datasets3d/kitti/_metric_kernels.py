@@ -165,21 +165,20 @@ def thresholds_from_scores(scores_desc, num_gt, n_sample_pts):
     return out[:m]
 
 
-@numba.njit(parallel=True, cache=True)
-def first_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt, scores, min_overlap,
-               tp_scores, tp_count):
-    """Match each GT (in order) to the highest-scoring unassigned detection overlapping it by more
-    than ``min_overlap``; write the scores of the true positives of frame ``f`` to
-    ``tp_scores[gi_off[f]:]`` and their number to ``tp_count[f]``."""
+@numba.njit(cache=True)
+def _first_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt, scores, min_overlap):
+    """Scores of the true positives when each GT (in order) takes the highest-scoring unassigned
+    detection that overlaps it by more than ``min_overlap``."""
     n_frames = gt_off.shape[0] - 1
-    for f in prange(n_frames):
+    tp_scores = np.empty(gi.shape[0])
+    n_tp = 0
+    for f in range(n_frames):
         ng = gt_off[f + 1] - gt_off[f]
         a0 = gi_off[f]
         na = gi_off[f + 1] - a0
         b0 = di_off[f]
         nb = di_off[f + 1] - b0
         assigned = np.zeros(nb, dtype=np.bool_)
-        count = 0
         for a in range(na):
             i = gi[a0 + a]
             best = -1
@@ -197,21 +196,22 @@ def first_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt, 
             assigned[best] = True
             if ign_gt[gt_off[f] + i] == 1 or ign_dt[dt_off[f] + di[b0 + best]] == 1:
                 continue
-            tp_scores[a0 + count] = best_score
-            count += 1
-        tp_count[f] = count
+            tp_scores[n_tp] = best_score
+            n_tp += 1
+    return tp_scores[:n_tp]
 
 
-@numba.njit(parallel=True, cache=True)
-def second_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt, scores, gt_alpha,
-                dt_alpha, dt_bbox, dc_boxes, dc_off, use_dontcare, with_aos, min_overlap, thresholds,
-                stats):
-    """At each score threshold, match each GT (in order) to the unassigned detection above the
+@numba.njit(cache=True)
+def _second_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt, scores, gt_alpha,
+                 dt_alpha, dt_bbox, dc_boxes, dc_off, use_dontcare, with_aos, min_overlap, thresholds,
+                 stats):
+    """At each score threshold, each GT (in order) takes the unassigned detection above the
     threshold with the largest overlap (more than ``min_overlap``; a counted detection is preferred
-    to an ignored one) and write ``tp, fp, fn, orientation similarity`` to ``stats[f, t]``."""
+    to an ignored one); add ``tp, fp, fn, orientation similarity`` of every frame to ``stats[t]``."""
     n_frames = gt_off.shape[0] - 1
     n_t = thresholds.shape[0]
-    for f in prange(n_frames):
+    frame_stats = np.zeros((n_t, 4))
+    for f in range(n_frames):
         ng = gt_off[f + 1] - gt_off[f]
         g0 = gt_off[f]
         d0 = dt_off[f]
@@ -219,6 +219,8 @@ def second_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt,
         na = gi_off[f + 1] - a0
         b0 = di_off[f]
         nb = di_off[f + 1] - b0
+        if na == 0 and nb == 0:
+            continue
         assigned = np.zeros(nb, dtype=np.bool_)
         # Candidates of each GT (overlap above the minimum), in detection order: most pairs of a
         # frame do not overlap at all, and the threshold loop below only needs these.
@@ -243,7 +245,7 @@ def second_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt,
             # count means the same set and the same statistics
             if above == prev_above:
                 for q in range(4):
-                    stats[f, t, q] = stats[f, t - 1, q]
+                    frame_stats[t, q] = frame_stats[t - 1, q]
                 continue
             prev_above = above
             assigned[:] = False
@@ -303,7 +305,46 @@ def second_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt, ign_dt,
                                 if iw * ih / ((db[2] - db[0]) * (db[3] - db[1])) > min_overlap:
                                     assigned[b] = True
                                     fp -= 1
-            stats[f, t, 0] = tp
-            stats[f, t, 1] = fp
-            stats[f, t, 2] = fn
-            stats[f, t, 3] = similarity
+            frame_stats[t, 0] = tp
+            frame_stats[t, 1] = fp
+            frame_stats[t, 2] = fn
+            frame_stats[t, 3] = similarity
+        for t in range(n_t):
+            for q in range(4):
+                stats[t, q] += frame_stats[t, q]
+
+
+@numba.njit(parallel=True, cache=True)
+def all_curves(ovs, blk, gt_off, dt_off, pair_gi, pair_gi_off, pair_di, pair_di_off, pair_gi_base,
+               pair_di_base, ign_gt, ign_dt, num_valid, scores, gt_alpha, dt_alpha, dt_bbox, dc_boxes,
+               dc_off, curve_pair, curve_metric, curve_min_overlap, curve_aos, n_sample_pts, stats,
+               n_thresholds):
+    """Every precision curve at once, one curve per thread task (each curve runs its frames in
+    order, as the reference does): one parallel launch per evaluation, however many curves.
+
+    A "pair" is a (class, difficulty) with its ignore flags ``ign_gt[p]``, ``ign_dt[p]`` and the
+    frame-local indices of its non-excluded GT / detections (``pair_gi[pair_gi_base[p]:]`` with
+    per-frame offsets ``pair_gi_off[p]``, likewise for detections). A curve is a pair with a
+    metric (0 bbox, 1 bev, 2 3d: the row of ``ovs``) and a minimum overlap; it writes its summed
+    ``tp, fp, fn, similarity`` per threshold to ``stats[c, :n_thresholds[c]]``.
+    """
+    for c in prange(curve_pair.shape[0]):
+        p = curve_pair[c]
+        metric = curve_metric[c]
+        ov = ovs[metric]
+        gi = pair_gi[pair_gi_base[p]:pair_gi_base[p + 1]]
+        di = pair_di[pair_di_base[p]:pair_di_base[p + 1]]
+        gi_off = pair_gi_off[p]
+        di_off = pair_di_off[p]
+        tp_scores = _first_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt[p], ign_dt[p],
+                                scores, curve_min_overlap[c])
+        if tp_scores.shape[0] == 0 or num_valid[p] == 0:
+            n_thresholds[c] = 0
+            continue
+        desc = np.sort(tp_scores)[::-1].copy()
+        thresholds = thresholds_from_scores(desc, num_valid[p], n_sample_pts)
+        n_t = min(thresholds.shape[0], stats.shape[1])
+        n_thresholds[c] = thresholds.shape[0]
+        _second_pass(ov, blk, gt_off, dt_off, gi, gi_off, di, di_off, ign_gt[p], ign_dt[p], scores,
+                     gt_alpha, dt_alpha, dt_bbox, dc_boxes, dc_off, metric == 0, curve_aos[c],
+                     curve_min_overlap[c], thresholds[:n_t], stats[c])

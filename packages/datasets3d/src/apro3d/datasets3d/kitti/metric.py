@@ -110,7 +110,9 @@ class _Flat:
         self.off = np.zeros(len(frames) + 1, dtype=np.int64)
         self.off[1:] = np.cumsum([len(f) for f in frames])
         cat = KittiLabels.concatenate(list(frames))
-        self.names = np.char.lower(cat.type.astype(str)) if len(cat) else np.zeros(0, dtype="<U1")
+        # lower-case through the few distinct names rather than every object
+        uniq, inverse = np.unique(cat.type.astype(str), return_inverse=True)
+        self.names = np.char.lower(uniq)[inverse.reshape(-1)] if len(cat) else np.zeros(0, dtype="<U1")
         self.exact_names = cat.type
         self.labels = cat
         self.height = cat.bbox[:, 3] - cat.bbox[:, 1]  # float64
@@ -146,13 +148,6 @@ def _compact(flags: np.ndarray, off: np.ndarray) -> tuple[np.ndarray, np.ndarray
     k_off = np.zeros(len(off), dtype=np.int64)
     k_off[1:] = np.cumsum(counts)
     return local.astype(np.int64), k_off
-
-
-def _thresholds_from_scores(scores: np.ndarray, num_gt: int) -> np.ndarray:
-    """Thin the sorted TP scores to at most 41 thresholds, one per 1/40 recall step."""
-    if len(scores) == 0 or num_gt == 0:
-        return np.zeros(0)
-    return _kernels().thresholds_from_scores(np.sort(scores)[::-1].copy(), num_gt, _N_SAMPLE_PTS)
 
 
 def _average_precision(prec: np.ndarray) -> tuple[float, float]:
@@ -206,12 +201,9 @@ def evaluate_labels(
     n_dt = np.diff(dt.off)
     blk = np.zeros(len(gt_frames) + 1, dtype=np.int64)
     blk[1:] = np.cumsum(n_gt * n_dt)
-    ov_bbox = np.zeros(blk[-1])
-    ov_bev = np.zeros(blk[-1])
-    ov_3d = np.zeros(blk[-1])
+    overlaps = np.zeros((3, blk[-1]))  # rows: bbox, bev, 3d
     k.frame_overlaps(gt.labels.bbox, gt.box, gt.off, dt.labels.bbox, dt.box, dt.off, blk,
-                     ov_bbox, ov_bev, ov_3d)
-    overlaps = (ov_bbox, ov_bev, ov_3d)
+                     overlaps[_BBOX], overlaps[_BEV], overlaps[_3D])
 
     dontcare = gt.exact_names == "DontCare"
     dc_boxes = np.ascontiguousarray(gt.labels.bbox[dontcare])
@@ -227,29 +219,60 @@ def evaluate_labels(
 
     scores = np.ascontiguousarray(dt.labels.score)
     sets = ("strict", "loose") if loose else ("strict",)
-    cache: dict[tuple, tuple] = {}
+
+    # (class, level) pairs: ignore flags and the compacted frame-local indices of what takes part
+    pairs = [(cls, level) for cls in classes for level in range(len(DIFFICULTIES))]
+    n_frames = len(gt_frames)
+    ign_gt = np.empty((len(pairs), len(gt.names)), dtype=np.int8)
+    ign_dt = np.empty((len(pairs), len(dt.names)), dtype=np.int8)
+    num_valid = np.empty(len(pairs), dtype=np.int64)
+    gi_off = np.empty((len(pairs), n_frames + 1), dtype=np.int64)
+    di_off = np.empty((len(pairs), n_frames + 1), dtype=np.int64)
+    gi_parts, di_parts = [], []
+    for p, (cls, level) in enumerate(pairs):
+        ign_gt[p], ign_dt[p], num_valid[p] = _ignore_flags(gt, dt, cls, level)
+        gi, gi_off[p] = _compact(ign_gt[p], gt.off)
+        di, di_off[p] = _compact(ign_dt[p], dt.off)
+        gi_parts.append(gi)
+        di_parts.append(di)
+    gi_base = np.concatenate([[0], np.cumsum([len(x) for x in gi_parts])]).astype(np.int64)
+    di_base = np.concatenate([[0], np.cumsum([len(x) for x in di_parts])]).astype(np.int64)
+
+    # curves: a pair, a metric and a minimum overlap (the loose set shares most of the strict one's)
+    curves: dict[tuple, int] = {}
+    for p, (cls, _) in enumerate(pairs):
+        for s in sets:
+            for metric in (_BBOX, _BEV, _3D):
+                curves.setdefault((p, metric, MIN_OVERLAPS[s][cls][metric]), len(curves))
+    keys = list(curves)
+    stats = np.zeros((len(keys), _N_SAMPLE_PTS, 4))
+    n_thresholds = np.zeros(len(keys), dtype=np.int64)
+    k.all_curves(
+        overlaps, blk, gt.off, dt.off,
+        np.concatenate(gi_parts).astype(np.int64), gi_off, np.concatenate(di_parts).astype(np.int64), di_off,
+        gi_base, di_base, ign_gt, ign_dt, num_valid, scores, gt.labels.alpha, dt.labels.alpha,
+        dt.labels.bbox, dc_boxes, dc_off,
+        np.array([key[0] for key in keys], dtype=np.int64), np.array([key[1] for key in keys], dtype=np.int64),
+        np.array([key[2] for key in keys], dtype=np.float64),
+        np.array([key[1] == _BBOX and compute_aos for key in keys], dtype=np.bool_),
+        _N_SAMPLE_PTS, stats, n_thresholds)
+    if (n_thresholds > _N_SAMPLE_PTS).any():  # cannot happen (see thresholds_from_scores)
+        raise AssertionError(f"{n_thresholds.max()} score thresholds, expected at most {_N_SAMPLE_PTS}")
+
     results = {s: {c: {m: {"R11": {}, "R40": {}} for m in METRICS} for c in classes} for s in sets}
-    for cls in classes:
-        for level, level_name in enumerate(DIFFICULTIES):
-            ign_gt, ign_dt, num_valid = _ignore_flags(gt, dt, cls, level)
-            gi, gi_off = _compact(ign_gt, gt.off)
-            di, di_off = _compact(ign_dt, dt.off)
-            for s in sets:
-                for metric in (_BBOX, _BEV, _3D):
-                    min_ov = MIN_OVERLAPS[s][cls][metric]
-                    key = (cls, level, metric, min_ov)
-                    if key not in cache:
-                        with_aos = metric == _BBOX and compute_aos
-                        cache[key] = _one_curve(
-                            k, overlaps[metric], blk, gt, dt, gi, gi_off, di, di_off, ign_gt, ign_dt,
-                            scores, dc_boxes, dc_off, metric, min_ov, num_valid, with_aos)
-                    ap, aos = cache[key]
-                    name = ("bbox", "bev", "3d")[metric]
-                    results[s][cls][name]["R11"][level_name] = ap[0]
-                    results[s][cls][name]["R40"][level_name] = ap[1]
-                    if metric == _BBOX:
-                        results[s][cls]["aos"]["R11"][level_name] = aos[0]
-                        results[s][cls]["aos"]["R40"][level_name] = aos[1]
+    for p, (cls, level) in enumerate(pairs):
+        level_name = DIFFICULTIES[level]
+        for s in sets:
+            for metric in (_BBOX, _BEV, _3D):
+                c = curves[(p, metric, MIN_OVERLAPS[s][cls][metric])]
+                with_aos = metric == _BBOX and compute_aos
+                ap, aos = _curve_ap(stats[c, :n_thresholds[c]], with_aos)
+                name = ("bbox", "bev", "3d")[metric]
+                results[s][cls][name]["R11"][level_name] = ap[0]
+                results[s][cls][name]["R40"][level_name] = ap[1]
+                if metric == _BBOX:
+                    results[s][cls]["aos"]["R11"][level_name] = aos[0]
+                    results[s][cls]["aos"]["R40"][level_name] = aos[1]
     out = results["strict"]
     if loose:
         for cls in classes:
@@ -274,34 +297,17 @@ def _check_values(flat: _Flat, name: str, sized: np.ndarray) -> None:
                              f"for object {row - int(flat.off[f])} ({lab.type[row]})")
 
 
-def _one_curve(k, ov, blk, gt, dt, gi, gi_off, di, di_off, ign_gt, ign_dt, scores, dc_boxes, dc_off,
-               metric, min_ov, num_valid, with_aos):
-    n_frames = len(gt.off) - 1
-    tp_scores = np.zeros(len(gi))
-    tp_count = np.zeros(n_frames, dtype=np.int64)
-    k.first_pass(ov, blk, gt.off, dt.off, gi, gi_off, di, di_off, ign_gt, ign_dt, scores,
-                 min_ov, tp_scores, tp_count)
-    # frame f wrote its tp_count[f] scores at the start of its slot gi_off[f]:gi_off[f + 1]
-    slot = np.diff(gi_off)
-    keep = np.arange(len(gi)) - np.repeat(gi_off[:-1], slot) < np.repeat(tp_count, slot)
-    thresholds = _thresholds_from_scores(tp_scores[keep], num_valid)
-    n_t = len(thresholds)
-    if n_t > _N_SAMPLE_PTS:  # cannot happen (see thresholds_from_scores); never index past 41
-        raise AssertionError(f"{n_t} score thresholds, expected at most {_N_SAMPLE_PTS}")
-    stats = np.zeros((n_frames, max(n_t, 1), 4))
-    if n_t:
-        k.second_pass(ov, blk, gt.off, dt.off, gi, gi_off, di, di_off, ign_gt, ign_dt, scores,
-                      gt.labels.alpha, dt.labels.alpha, dt.labels.bbox, dc_boxes, dc_off,
-                      metric == _BBOX, with_aos, min_ov, thresholds, stats)
-    pr = stats.sum(axis=0)[:n_t]
+def _curve_ap(pr: np.ndarray, with_aos: bool) -> tuple[tuple, tuple]:
+    """AP (R11, R40) and AOS from the summed ``tp, fp, fn, similarity`` at each threshold."""
+    n_t = len(pr)
     prec = np.zeros(_N_SAMPLE_PTS)
     orient = np.zeros(_N_SAMPLE_PTS)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        denom = pr[:, 0] + pr[:, 1]
-        # tp + fp == 0 at a threshold (every detection above it landed on ignored objects) makes
-        # the reference divide 0 by 0; precision 0 is the value that keeps the curve a number.
-        prec[:n_t] = np.where(denom > 0, pr[:, 0] / np.where(denom > 0, denom, 1), 0.0)
-        orient[:n_t] = np.where(denom > 0, pr[:, 3] / np.where(denom > 0, denom, 1), 0.0)
+    denom = pr[:, 0] + pr[:, 1]
+    # tp + fp == 0 at a threshold (every detection above it landed on ignored objects) makes
+    # the reference divide 0 by 0; precision 0 is the value that keeps the curve a number.
+    safe = np.where(denom > 0, denom, 1.0)
+    prec[:n_t] = np.where(denom > 0, pr[:, 0] / safe, 0.0)
+    orient[:n_t] = np.where(denom > 0, pr[:, 3] / safe, 0.0)
     for i in range(n_t):
         prec[i] = prec[i:n_t].max()
         orient[i] = orient[i:n_t].max()
