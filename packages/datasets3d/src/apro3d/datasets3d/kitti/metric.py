@@ -37,7 +37,8 @@ double precision. Results agree unless an overlap lies within ~1e-6 of a thresho
 
 Frames without GT, without detections, or without either are legal anywhere in the list.
 
-Kernels are numba ``njit(parallel=True, cache=True)`` loops over frames, compiled on first use.
+Kernels are numba ``njit(parallel=True, cache=True)``, compiled (or loaded from the cache) on first
+use: the overlaps in parallel over frames, then every precision curve in parallel over curves.
 """
 
 from __future__ import annotations
