@@ -8,7 +8,7 @@ import torch
 
 from apro3d.box_ops.structures import GroundTruth
 from apro3d.datasets3d.augment import Compose, RandomFlipX, RandomRotation, RandomScaling
-from apro3d.datasets3d.batching import FrameBatch, TorchFrameDataset, collate_frames
+from apro3d.datasets3d.batching import FrameBatch, TorchFrameDataset, collate_frames, frame_loader
 from apro3d.datasets3d.frame import Frame
 from apro3d.datasets3d.kitti import KittiDataset
 
@@ -75,3 +75,26 @@ def test_torch_dataset_with_kitti_and_dataloader(kitti_samples):
         TorchFrameDataset(3)
     with pytest.raises(ValueError, match="point_cloud_range"):
         TorchFrameDataset(ds, point_cloud_range=(0, 0, 0, 0, 0, 0))
+
+
+def _sampling_pipeline(kitti_samples):
+    from apro3d.datasets3d.augment import GTSampler, build_gt_database
+
+    ds = KittiDataset(kitti_samples, split="sample")
+    small = [ds[i] for i in range(3)]
+    db = build_gt_database(small, classes=ds.classes)  # runs numba's parallel kernels in this process
+    return TorchFrameDataset(small, Compose([GTSampler(db, ds.classes, {"Car": 8}), RandomFlipX()]), seed=2)
+
+
+@pytest.mark.slow
+def test_frame_loader_workers_survive_numba_parallel_in_the_parent(kitti_samples):
+    # with a "fork" context this dies ("fork() called from a process already using GNU OpenMP")
+    # wherever numba runs on GNU OpenMP, as on our CI machine
+    t = _sampling_pipeline(kitti_samples)
+    serial = [b.boxes for b in frame_loader(t, batch_size=2)]
+    with_workers = [b.boxes for b in frame_loader(t, batch_size=2, num_workers=1)]
+    assert len(serial) == len(with_workers) == 2
+    for a, b in zip(serial, with_workers, strict=True):
+        torch.testing.assert_close(a, b)  # same (seed, epoch, index) draws in the worker
+    with pytest.raises(ValueError, match="batch_size"):
+        frame_loader(t, batch_size=0)

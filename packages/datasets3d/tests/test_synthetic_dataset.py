@@ -157,6 +157,9 @@ def test_cli_writes_a_dataset(tmp_path, capsys):
     with pytest.raises(SystemExit):  # existing dataset without --overwrite: a clear CLI error
         main(["--out", str(out), "--frames", "1"])
     assert "already exists" in capsys.readouterr().err
+    assert main(["--out", str(out), "--frames", "1", "--overwrite", "--azimuth-step", "1.5"]) == 0
+    assert [p.name for p in (out / "training/velodyne").iterdir()] == ["000000.bin"]
+    assert (out / "ImageSets/trainval.txt").read_text().split() == ["000000"]
 
 
 @pytest.mark.parametrize("kwargs, match", [

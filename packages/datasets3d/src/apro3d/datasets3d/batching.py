@@ -15,7 +15,7 @@ import torch
 from apro3d.datasets3d.cropping import check_point_cloud_range, crop_to_range
 from apro3d.datasets3d.frame import Frame
 
-__all__ = ["FrameBatch", "TorchFrameDataset", "collate_frames"]
+__all__ = ["FrameBatch", "TorchFrameDataset", "collate_frames", "frame_loader"]
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,8 @@ class TorchFrameDataset(torch.utils.data.Dataset):
                   ``(seed, epoch, index)``: augmentation is reproducible whatever the worker layout.
     point_cloud_range: a final crop after augmentation (rotation and scaling move points).
 
-    Use ``torch.utils.data.DataLoader(ds, batch_size=..., collate_fn=collate_frames)``.
+    Use :func:`frame_loader` (or a ``DataLoader`` with ``collate_fn=collate_frames``; with workers, a
+    ``"spawn"`` or ``"forkserver"`` context — see :func:`frame_loader`).
     """
 
     def __init__(self, source, augmentation: Callable[[Frame, np.random.Generator], Frame] | None = None,
@@ -131,3 +132,27 @@ class TorchFrameDataset(torch.utils.data.Dataset):
         if self.point_cloud_range is not None:
             frame = crop_to_range(frame, self.point_cloud_range)
         return frame
+
+
+def frame_loader(dataset, batch_size: int, *, shuffle: bool = False, sampler=None, num_workers: int = 0,
+                 drop_last: bool = False, multiprocessing_context: str | None = None,
+                 persistent_workers: bool | None = None, **kwargs) -> torch.utils.data.DataLoader:
+    """A ``DataLoader`` of :class:`FrameBatch` (``collate_fn=collate_frames``).
+
+    With ``num_workers > 0`` the workers start by ``"spawn"`` unless told otherwise: numba's
+    parallel kernels (ray casting, points-in-boxes, IoU) run on GNU OpenMP where numba picks it, and
+    a process that forks after using GNU OpenMP kills its children at their first parallel call
+    ("fork() called from a process already using GNU OpenMP"). Workers are kept between epochs by
+    default, so the start-up cost is paid once. Other keyword arguments go to ``DataLoader``.
+    """
+    if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
+        raise ValueError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
+    if num_workers and multiprocessing_context is None:
+        multiprocessing_context = "spawn"
+    if persistent_workers is None:
+        persistent_workers = num_workers > 0
+    return torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=shuffle, sampler=sampler, num_workers=num_workers,
+        collate_fn=collate_frames, drop_last=drop_last,
+        multiprocessing_context=multiprocessing_context if num_workers else None,
+        persistent_workers=persistent_workers, **kwargs)

@@ -118,7 +118,8 @@ def generate_dataset(out: str | os.PathLike, frames: int, seed: int = 0, val_fra
     """Write ``frames`` synthetic frames in the KITTI layout under ``out``; return ``out``.
 
     The last ``val_frames`` frames form ``ImageSets/val.txt``, the others ``train.txt``.
-    An existing ``out/training`` is an error unless ``overwrite`` (then files are replaced).
+    An existing ``out/training`` is an error unless ``overwrite``: then its frames are replaced and
+    frame files beyond the new count are removed, so the folder holds exactly the new dataset.
     """
     frames = _check_count(frames, "frames", 1)
     val_frames = _check_count(val_frames, "val_frames", 0)
@@ -147,6 +148,12 @@ def generate_dataset(out: str | os.PathLike, frames: int, seed: int = 0, val_fra
                           f"# Plane\nWidth 4\nHeight 1\n{a:.6e} {b:.6e} {c:.6e} {d:.6e}\n")
         shapes[f"training/{frame_id}"] = {"source": "synthetic camera 2",
                                           "width_height": [IMAGE_SHAPE[1], IMAGE_SHAPE[0]]}
+    if overwrite:
+        keep = set(ids)
+        for d in dirs.values():
+            for stale in d.iterdir():
+                if stale.is_file() and stale.suffix in (".bin", ".txt") and stale.stem not in keep:
+                    stale.unlink()
     n_train = frames - val_frames
     for name, part in (("train", ids[:n_train]), ("val", ids[n_train:]), ("trainval", ids)):
         write_text_atomic(out / "ImageSets" / f"{name}.txt", "".join(i + "\n" for i in part))
