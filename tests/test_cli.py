@@ -134,3 +134,36 @@ def test_points_file_of_wrong_size(trained, tmp_path, capsys):
 def test_console_script_and_module_entry_point():
     out = subprocess.run([sys.executable, "-m", "apro3d.app", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "demo" in out.stdout and "convert" in out.stdout
+
+
+@pytest.mark.slow
+def test_visualize_attention(trained, tmp_path):
+    import torch
+
+    from apro3d.app.attention_figure import attention_weights
+    from apro3d.app.detector import Detector
+
+    assert main(["visualize", "attention", "--checkpoint", str(trained / "last.pt"), "--frame", "000003",
+                 "--out", str(tmp_path), "--rois", "2", "--channels", "0", "5"]) == 0
+    from PIL import Image
+
+    with Image.open(tmp_path / "attention_000003.png") as im:
+        assert im.size[0] == 2 * 220
+
+    # the hooked weights are the per-channel softmax of Eq. 4: over each ROI's points they sum to 1,
+    # one call per (repetition, source) in the sequential order
+    refiner = Detector.from_checkpoint(trained / "last.pt").model.refiner.eval()
+    cfg = refiner.config
+    torch.manual_seed(0)
+    r = 3
+    from apro3d.roi_refiners.pooling import PooledPoints
+
+    pooled = {s.name: PooledPoints(torch.randn(r, s.num_points, 3), torch.randn(r, s.num_points, s.channels),
+                                   torch.zeros(r, dtype=torch.bool), torch.full((r,), s.num_points))
+              for s in cfg.sources}
+    sizes, labels = torch.tensor([[3.9, 1.6, 1.5]] * r), torch.zeros(r, dtype=torch.long)
+    calls = attention_weights(refiner, pooled, sizes, labels)
+    assert len(calls) == cfg.repetitions * len(cfg.sources)
+    assert [c["source"] for c in calls[: len(cfg.sources)]] == [s.name for s in cfg.sources]
+    for c in calls:
+        torch.testing.assert_close(c["weights"].sum(1), torch.ones(r, cfg.attention_dim))
