@@ -140,7 +140,8 @@ def test_stride1_point_features_are_the_voxel_centres_of_the_points(make_tiny_co
     with torch.no_grad():
         out = rpn(pts, 2)
     f1 = out.features["x_conv1"]
-    got = sorted(zip(f1.batch_index.tolist(), [tuple(round(v, 4) for v in r) for r in f1.xyz.tolist()]))
+    got = sorted(zip(f1.batch_index.tolist(), [tuple(round(v, 4) for v in r) for r in f1.xyz.tolist()],
+                     strict=True))
     by_hand = [(0, (1.25, -0.55, -1.95)), (0, (5.05, 2.95, 0.45)), (1, (0.05, -3.15, -2.95))]
     assert got == sorted(by_hand)
     assert f1.stride == 1 and out.features["x_conv4"].stride == 8
