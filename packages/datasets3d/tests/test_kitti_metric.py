@@ -767,3 +767,11 @@ def test_overlap_kernel_degenerate_cases(ry):
     np.testing.assert_allclose([o2[0], ob[0], o3[0]], 1.0, atol=1e-12)
     np.testing.assert_allclose([ob[1], o3[1]], 0.5, atol=1e-12)
     np.testing.assert_allclose([o2[2], ob[2], o3[2]], 0.0, atol=1e-9)
+
+
+def test_matches_oracle_with_tied_scores():
+    # scores on a 0.1 grid: ties inside frames and across them; the first detection in file order
+    # wins a tie, as in the reference
+    gts, dts = random_frames(5, 20)
+    dts = [KittiLabels(**{**d.__dict__, "score": np.round(d.score, 1)}) for d in dts]
+    assert_same(evaluate_labels(gts, dts, loose=True), oracle_evaluate(gts, dts, loose=True))
