@@ -6,6 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from apro3d.datasets3d.kitti.labels import (
     KittiLabels,
     format_label_line,
@@ -15,8 +18,6 @@ from apro3d.datasets3d.kitti.labels import (
     read_label_file,
     read_result_file,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 LINE = "Car 0.52 0 -2.07 835.06 166.73 1241.00 374.00 1.57 1.54 3.22 2.86 1.56 5.12 -1.59"
 
