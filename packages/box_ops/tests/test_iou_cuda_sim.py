@@ -39,6 +39,7 @@ B = np.array(
         [-30.0, 5.0, 0.0, 2.0, 4.0, 1.0, 0.1],  # far from everything
     ]
 )
+TALL = np.concatenate([A + [dx, 0, 0, 0, 0, 0, 0] for dx in (0.0, 0.5, 1.0)])  # 18 rows
 IMG_A = np.array([[0.0, 0.0, 10.0, 10.0], [5.0, 5.0, 20.0, 30.0], [100.0, 0.0, 101.0, 1.0]])
 IMG_B = np.array([[0.0, 0.0, 5.0, 10.0], [10.0, 0.0, 20.0, 10.0], [6.0, 6.0, 8.0, 8.0]])
 
@@ -64,6 +65,11 @@ SCRIPT = textwrap.dedent(
             a_head = cuda.to_device(np.array(data["a"][:len(data["b"])], dtype=dtype))
             _iou_cuda.iou_aligned(a_head, b, al, use_z)
             out[f"{name}_aligned_{dtype}"] = al.copy_to_host().tolist()
+    # more rows than one 16 x 16 block holds: catches a grid laid out with rows and columns swapped
+    tall = np.array(data["tall"])
+    m = cuda.to_device(np.zeros((len(tall), 3)))
+    _iou_cuda.iou_matrix(cuda.to_device(tall), cuda.to_device(np.array(data["b"][:3])), m, False)
+    out["tall"] = m.copy_to_host().tolist()
     ia = cuda.to_device(np.array(data["img_a"]))
     ib = cuda.to_device(np.array(data["img_b"]))
     m = cuda.to_device(np.zeros((len(data["img_a"]), len(data["img_b"]))))
@@ -105,7 +111,7 @@ def sim_results():
     problems = _nms_problems()
     payload = {
         "a": A.tolist(), "b": B.tolist(), "img_a": IMG_A.tolist(), "img_b": IMG_B.tolist(),
-        "nms": [(boxes.tolist(), thr, k) for boxes, thr, k in problems],
+        "nms": [(boxes.tolist(), thr, k) for boxes, thr, k in problems], "tall": TALL.tolist(),
     }
     env = dict(os.environ, NUMBA_ENABLE_CUDASIM="1")
     proc = subprocess.run([sys.executable, "-c", SCRIPT], input=json.dumps(payload), capture_output=True,
@@ -129,8 +135,11 @@ def test_sim_iou_kernels_equal_cpu(sim_results, dtype):
 
 
 @pytest.mark.slow
-def test_sim_iou_2d_equals_cpu(sim_results):
+def test_sim_iou_2d_and_multi_block_grid_equal_cpu(sim_results):
     res, _ = sim_results
+    want = iou_bev(TALL, B[:3])
+    assert (want[16:] > 0).any()
+    np.testing.assert_allclose(res["tall"], want, rtol=0, atol=1e-12)
     np.testing.assert_allclose(res["iou_2d"], iou_2d(IMG_A, IMG_B), rtol=0, atol=1e-12)
 
 

@@ -87,7 +87,7 @@ def _kernels():
 
     @cuda.jit
     def iou_matrix_kernel(a, b, out, use_z):
-        i, j = cuda.grid(2)
+        j, i = cuda.grid(2)  # x runs along the row: neighbouring threads write neighbouring cells
         if i < a.shape[0] and j < b.shape[0]:
             px = cuda.local.array((2, SCRATCH), f64)
             py = cuda.local.array((2, SCRATCH), f64)
@@ -103,7 +103,7 @@ def _kernels():
 
     @cuda.jit
     def iou_2d_kernel(a, b, out):
-        i, j = cuda.grid(2)
+        j, i = cuda.grid(2)  # x runs along the row: neighbouring threads write neighbouring cells
         if i < a.shape[0] and j < b.shape[0]:
             ax1 = f64(a[i, 0])
             ay1 = f64(a[i, 1])
@@ -183,7 +183,7 @@ def iou_matrix(a, b, out, use_z: bool, stream=0) -> None:
     n, m = a.shape[0], b.shape[0]
     if n == 0 or m == 0:
         return
-    grid = (_ceil_div(n, PAIR_BLOCK), _ceil_div(m, PAIR_BLOCK))
+    grid = (_ceil_div(m, PAIR_BLOCK), _ceil_div(n, PAIR_BLOCK))
     _kernels()["matrix"][grid, (PAIR_BLOCK, PAIR_BLOCK), stream](a, b, out, use_z)
 
 
@@ -200,7 +200,7 @@ def iou_2d(a, b, out, stream=0) -> None:
     n, m = a.shape[0], b.shape[0]
     if n == 0 or m == 0:
         return
-    grid = (_ceil_div(n, PAIR_BLOCK), _ceil_div(m, PAIR_BLOCK))
+    grid = (_ceil_div(m, PAIR_BLOCK), _ceil_div(n, PAIR_BLOCK))
     _kernels()["iou_2d"][grid, (PAIR_BLOCK, PAIR_BLOCK), stream](a, b, out)
 
 
