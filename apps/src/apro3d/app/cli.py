@@ -57,8 +57,9 @@ def cmd_eval(args) -> int:
             raise UserError(f"{args.config}: its model section differs from the checkpoint's; "
                             f"evaluate with the config the checkpoint was trained with")
         detector.config = cfg
-    out = Path(args.out or Path(args.checkpoint).parent / f"eval_{args.split}")
-    results = evaluate_split(detector, args.split, out, stages=("final",))
+    split = args.split or detector.config.data.val_split
+    out = Path(args.out or Path(args.checkpoint).parent / f"eval_{split}")
+    results = evaluate_split(detector, split, out, stages=("final",))
     print(format_table(results))
     if args.save_json:
         _write_json(Path(args.save_json), results["final"])
@@ -164,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="evaluate a checkpoint on a split with the KITTI metric")
     p.add_argument("config", nargs="?", help="optional config (defaults to the checkpoint's own)")
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--split", default="val")
+    p.add_argument("--split", help="default: the config's data.val_split")
     p.add_argument("--out")
     p.add_argument("--save-json")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")

@@ -53,16 +53,34 @@ class SyntheticDataConfig:
 
 
 @dataclass(frozen=True)
+class NuScenesDataConfig:
+    version: str = "v1.0-trainval"
+    sweeps: int = 10
+    cbgs: bool = True  # class-balanced grouping and sampling of the training split
+
+
+@dataclass(frozen=True)
 class DataConfig:
-    kind: Literal["kitti", "synthetic"]
+    kind: Literal["kitti", "synthetic", "nuscenes"]
     root: str  # relative paths are relative to the working directory
     classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
     train_split: str = "train"
     val_split: str = "val"
-    fov_only: bool = True
+    fov_only: bool = True  # KITTI-format data: keep the camera-2 field of view only
     image_shapes: str | None = None  # KITTI without image_2: a JSON of image sizes (see datasets3d)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     synthetic: SyntheticDataConfig | None = None
+    nuscenes: NuScenesDataConfig | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind == "nuscenes":
+            if self.nuscenes is None:
+                raise ValueError("nuscenes: data.kind 'nuscenes' needs a nuscenes section (version, sweeps)")
+            if self.augment.gt_sampling:
+                raise ValueError("augment.gt_sampling: the ground-truth database is built from KITTI-format "
+                                 "frames; set it to {} for nuScenes")
+        elif self.nuscenes is not None:
+            raise ValueError(f"nuscenes: only for data.kind 'nuscenes', not {self.kind!r}")
 
 
 @dataclass(frozen=True)
@@ -169,13 +187,48 @@ def ensure_synthetic(cfg: DataConfig, *, log=print) -> Path:
     return root
 
 
-def open_split(cfg: DataConfig, split: str, point_cloud_range: Sequence[float] | None):
-    """A ``KittiDataset`` over one split of the configured folder (synthetic data is KITTI-format)."""
+class NuScenesFrames:
+    """nuScenes frames as the detector trains on them: the configured classes with 0-based labels,
+    boxes cut to the head's ``box_columns`` (7 for the official code-size-7 model: velocity is then
+    not regressed), points and boxes cropped to the point-cloud range."""
+
+    def __init__(self, dataset, classes: Sequence[str], box_columns: int,
+                 point_cloud_range: Sequence[float] | None) -> None:
+        self.dataset, self.classes, self.box_columns = dataset, tuple(classes), int(box_columns)
+        self.range = None if point_cloud_range is None else tuple(point_cloud_range)
+        self.frame_ids = [dataset.sample_tokens[int(i)] for i in dataset.indices]
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int):
+        from apro3d.datasets3d.cropping import crop_to_range
+        from apro3d.datasets3d.frame import Frame
+
+        frame = self.dataset[index]
+        frame = frame.select_boxes(np.isin(frame.names, self.classes))
+        label = np.array([self.classes.index(n) for n in frame.names], dtype=np.int64)
+        frame = Frame(frame.frame_id, frame.points, np.ascontiguousarray(frame.boxes[:, :self.box_columns]),
+                      frame.names, frame.difficulty, frame.calib, frame.image_shape,
+                      {**frame.annotations, "label": label}, frame.meta)
+        return frame if self.range is None else crop_to_range(frame, self.range)
+
+
+def open_split(cfg: DataConfig, split: str, point_cloud_range: Sequence[float] | None, *,
+               box_columns: int = 7, training: bool = False):
+    """Frames of one split: a ``KittiDataset`` for KITTI-format folders (the synthetic world is one),
+    ``NuScenesFrames`` for nuScenes."""
     from apro3d.datasets3d.kitti.dataset import KittiDataset
 
     root = dataset_root(cfg)
     if not root.is_dir():
         raise ValueError(f"data.root: dataset folder {root} does not exist")
+    if cfg.kind == "nuscenes":
+        from apro3d.datasets3d.nuscenes.dataset import NuScenesDataset
+
+        ns = cfg.nuscenes
+        ds = NuScenesDataset(root, version=ns.version, split=split, sweeps=ns.sweeps, cbgs=training and ns.cbgs)
+        return NuScenesFrames(ds, cfg.classes, box_columns, point_cloud_range)
     shapes: Any = cfg.image_shapes
     if shapes is None and (root / "image_shapes.json").is_file():
         shapes = root / "image_shapes.json"
@@ -199,7 +252,8 @@ class TrainingFrames:
         data = cfg.data
         self.range = tuple(cfg.model.rpn.voxelizer.point_cloud_range)
         # no range crop before augmentation: rotation and scaling move points in and out of it
-        self.source = open_split(data, data.train_split, None)
+        self.source = open_split(data, data.train_split, None, box_columns=cfg.model.rpn.head.box_size,
+                                 training=True)
         steps = []
         aug = data.augment
         if aug.gt_sampling:
