@@ -31,6 +31,7 @@ from .experiment import (
     load_config,
     model_loss,
 )
+from .precise_bn import recalibrate_batchnorm
 from .render import render_bev
 from .trainer import Trainer
 
@@ -83,8 +84,23 @@ def format_demo_table(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def recalibrate_demo_batchnorm(model, dataset, cfg, batches: int) -> int:
+    """Precise BN over ``batches`` training batches (see ``precise_bn``): a short schedule leaves the
+    momentum-0.01 running statistics far from the trained model's."""
+    bs = cfg.train.batch_size
+    n = min(batches, len(dataset) // bs)
+
+    def gen():
+        for k in range(n):
+            samples = [dataset.get(k * bs + j, np.random.default_rng([cfg.train.seed, 10**6, k * bs + j]))
+                       for j in range(bs)]
+            yield collate_for_model(samples, torch.device("cpu"))
+
+    return recalibrate_batchnorm(model, gen(), model_loss)
+
+
 def run_demo(out: Path, minutes: float = 8.0, *, config: str = "synthetic/apro3d.yaml",
-             render_frames: int = 4, overrides: tuple[str, ...] = ()) -> dict:
+             render_frames: int = 4, overrides: tuple[str, ...] = (), bn_batches: int = 24) -> dict:
     if minutes <= 0:
         raise ValueError(f"--minutes: expected a positive budget, got {minutes}")
     out = Path(out)
@@ -113,6 +129,9 @@ def run_demo(out: Path, minutes: float = 8.0, *, config: str = "synthetic/apro3d
                       extra_state={"config": to_dict(cfg)})
     summary = trainer.fit()
     print(f"      {summary['global_step']} steps in {summary['seconds'] / 60:.1f} min")
+    n_bn = recalibrate_demo_batchnorm(trainer.module, dataset, cfg, bn_batches)
+    trainer.save()
+    print(f"      BatchNorm statistics re-estimated on {n_bn} training batches")
 
     print("[3/4] evaluating on the val split (official KITTI metric, R40)")
     detector = Detector(cfg, copy.deepcopy(trainer.module))
