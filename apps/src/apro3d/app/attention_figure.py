@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ._io import atomic_write
 from .detector import Detector
 from .experiment import open_split
-from .render import _atomic_write
 
 __all__ = ["attention_weights", "render_attention"]
 
@@ -123,5 +123,5 @@ def render_attention(checkpoint: Path, frame_id: str, out_dir: Path, *, split: s
             draw.text((ci * panel + 4, r * panel + 4), f"ROI {r} {name} ch {ch}", fill=(230, 230, 230))
     out = Path(out_dir) / f"attention_{frame_id}.png"
     out.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out, lambda tmp: image.save(tmp, format="PNG"))
+    atomic_write(out, lambda tmp: image.save(tmp, format="PNG"))
     return [out]

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -200,14 +199,6 @@ def to_dict(obj: Any) -> Any:
 
 def save_yaml(data: Any, path: str | os.PathLike) -> None:
     """Write ``data`` (a dataclass or mapping) as YAML, atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = yaml.safe_dump(to_dict(data), sort_keys=False)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from ._io import write_text_atomic
+
+    write_text_atomic(path, yaml.safe_dump(to_dict(data), sort_keys=False))

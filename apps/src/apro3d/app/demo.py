@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ._io import write_text_atomic
 from .config import save_yaml, to_dict
 from .detector import Detector
 from .evaluation import evaluate_split
@@ -138,7 +139,7 @@ def run_demo(out: Path, minutes: float = 8.0, *, config: str = "synthetic/apro3d
     results = evaluate_split(detector, cfg.data.val_split, out / "results", stages=("first_stage", "final"))
     table = format_demo_table(results)
     print(table)
-    (out / "metrics.json").write_text(json.dumps(results, indent=2))
+    write_text_atomic(out / "metrics.json", json.dumps(results, indent=2))
 
     print("[4/4] drawing bird's-eye views")
     from .experiment import open_split

@@ -7,7 +7,6 @@ either format by hand would buy nothing.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -15,22 +14,12 @@ import numpy as np
 
 from apro3d.box_ops import bev_corners, corners
 
+from ._io import atomic_write
+
 __all__ = ["render_bev", "render_glb"]
 
 GT_COLOUR = (60, 220, 90)
 PRED_COLOUR = (255, 70, 60)
-
-
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def render_bev(
@@ -103,7 +92,7 @@ def render_bev(
     if title:
         draw.text((6, 6), title, fill=(235, 235, 235))
     out = Path(path)
-    _atomic_write(out, lambda tmp: image.save(tmp, format="PNG"))
+    atomic_write(out, lambda tmp: image.save(tmp, format="PNG"))
     return out
 
 
@@ -138,5 +127,5 @@ def render_glb(
         path3d.colors = np.tile([*colour, 255], (len(path3d.entities), 1))
         scene.add_geometry(path3d, node_name=f"{name}_boxes")
     out = Path(path)
-    _atomic_write(out, lambda tmp: scene.export(tmp, file_type="glb"))
+    atomic_write(out, lambda tmp: scene.export(tmp, file_type="glb"))
     return out
