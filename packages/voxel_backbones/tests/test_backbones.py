@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -95,20 +97,26 @@ def test_map_shapes_and_strides_per_config(config, channels):
     assert bev_depth_of(nz) == 2
 
 
-def test_height_compression_channel_order():
-    class Dense:
-        def __init__(self, t):
-            self.t = t
+def test_height_compression_equals_spconv_dense(make_tiny_config):
+    from apro3d.voxel_backbones import spconv_backend as sb
 
-        def dense(self):
-            return self.t
-
-    vol = torch.arange(3 * 2, dtype=torch.float32).view(1, 3, 2, 1, 1)  # (B, C=3, D=2, H, W)
-    bev = HeightCompression(6)(Dense(vol))
-    # channel c * D + d
-    assert bev[0, :, 0, 0].tolist() == [vol[0, c, d, 0, 0].item() for c in range(3) for d in range(2)]
+    gen = torch.Generator().manual_seed(0)
+    cols = [torch.randint(0, n, (40,), generator=gen) for n in (2, 2, 3, 4)]  # b, z, y, x
+    idx = torch.unique(torch.stack(cols, 1), dim=0).int()
+    feats = torch.randn(idx.shape[0], 3, generator=gen, requires_grad=True)
+    x = sb.sparse_tensor(feats, idx, [2, 3, 4], 2)
+    bev = HeightCompression(6)(x)
+    # independent oracle: spconv's own dense() (B, C, D, H, W), channel c * D + d
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = x.dense()
+    torch.testing.assert_close(bev, ref.reshape(2, 6, 3, 4))
+    b0, z0, y0, x0 = idx[0].tolist()
+    assert bev[b0, 2 * 2 + z0, y0, x0] == feats[0, 2]
+    bev.sum().backward()
+    torch.testing.assert_close(feats.grad, torch.ones_like(feats))
     with pytest.raises(ValueError, match="C x D = 8"):
-        HeightCompression(8)(Dense(vol))
+        HeightCompression(8)(x)
 
 
 def test_bev_backbone_shapes_and_config_errors():
