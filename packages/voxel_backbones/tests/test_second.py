@@ -209,3 +209,26 @@ def test_config_errors(make_tiny_config):
         dataclasses.replace(cfg, voxelizer=dataclasses.replace(
             cfg.voxelizer, point_cloud_range=(0.0, -3.2, -3.0, 7.2, 3.2, 1.0)))
     assert isinstance(cfg, SECONDConfig)
+
+
+def test_kitti_preset_end_to_end_on_a_real_frame(kitti_samples):
+    import numpy as np
+
+    from apro3d.voxel_backbones.presets import KITTI
+
+    raw = np.fromfile(kitti_samples / "training" / "velodyne_reduced" / "000008.bin", dtype=np.float32)
+    pts = torch.from_numpy(raw.reshape(-1, 4))
+    pts = torch.cat([torch.zeros(len(pts), 1), pts], dim=1)
+    torch.manual_seed(0)
+    rpn = SECONDRPN(KITTI).eval()
+    with torch.no_grad():
+        out = rpn(pts, 1)
+    assert out.proposals.boxes.shape == (1, 100, 7) and bool(out.proposals.valid.all())
+    lo, hi = torch.tensor(KITTI.voxelizer.point_cloud_range[:3]), torch.tensor(KITTI.voxelizer.point_cloud_range[3:])
+    vz = KITTI.voxelizer.voxel_size[2]
+    for name, f in out.features.items():
+        assert bool(((f.xyz[:, :2] >= lo[:2]) & (f.xyz[:, :2] <= hi[:2])).all()), name
+        # OpenPCDet's sparse grid is nz + 1 voxels deep, so a coarse cell's centre can sit up to one
+        # coarse cell above z_max (x_conv2: 1.1 m for z_max 1 m)
+        assert bool((f.xyz[:, 2] >= lo[2]).all() & (f.xyz[:, 2] <= hi[2] + vz * f.stride).all()), name
+    assert {k: f.channels for k, f in out.features.items()} == rpn.feature_channels
