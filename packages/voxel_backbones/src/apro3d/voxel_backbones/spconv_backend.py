@@ -81,8 +81,10 @@ def spconv_module():
     global _SPCONV
     if _SPCONV is None:
         with warnings.catch_warnings():
-            # spconv 2.3.6 uses torch.cuda.amp decorators that newer torch deprecates; not ours to fix.
+            # spconv 2.3.6 uses torch.cuda.amp decorators that newer torch deprecates, and its build helper
+            # ccimport calls locale.getdefaultlocale(); neither is ours to fix, both fire only on import.
             warnings.simplefilter("ignore", FutureWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
             import spconv
             import spconv.pytorch as spconv_pytorch
         check_spconv_version(spconv.__version__)
