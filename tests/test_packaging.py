@@ -90,3 +90,18 @@ def test_box_ops_import_is_cheap():
             "print(bad); sys.exit(1 if bad else 0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+@pytest.mark.parametrize("module", ["apro3d.box_ops", "apro3d.datasets3d.kitti", "apro3d.datasets3d.augment",
+                                    "apro3d.datasets3d.nuscenes", "apro3d.datasets3d.synthetic",
+                                    "apro3d.voxel_backbones", "apro3d.roi_refiners"])
+def test_every_lazy_public_name_resolves(module):
+    import importlib
+
+    mod = importlib.import_module(module)
+    assert mod.__all__, module
+    for name in mod.__all__:
+        assert getattr(mod, name) is not None, f"{module}.{name}"
+        assert name in dir(mod)
+    with pytest.raises(AttributeError, match="no attribute 'not_a_name'"):
+        mod.not_a_name  # noqa: B018

@@ -7,7 +7,7 @@ numba compile).
 
 from __future__ import annotations
 
-import importlib
+from apro3d.box_ops.lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -30,17 +30,4 @@ _EXPORTS = {
     "from_apro3d_official": "convert",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'apro3d.roi_refiners' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -5,7 +5,7 @@ Names resolve lazily: ``import apro3d.voxel_backbones`` imports neither spconv n
 
 from __future__ import annotations
 
-import importlib
+from apro3d.box_ops.lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -39,17 +39,4 @@ _EXPORTS = {
     "PRESETS": "presets",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'apro3d.voxel_backbones' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

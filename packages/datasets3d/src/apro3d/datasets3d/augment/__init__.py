@@ -6,7 +6,7 @@ hand the result to ``TorchFrameDataset(..., augmentation=...)``. Names resolve l
 
 from __future__ import annotations
 
-import importlib
+from apro3d.box_ops.lazy import lazy_exports
 
 _EXPORTS = {
     "GTDatabase": "gt_database",
@@ -18,13 +18,4 @@ _EXPORTS = {
     "Compose": "transforms",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

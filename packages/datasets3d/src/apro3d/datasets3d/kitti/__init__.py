@@ -5,7 +5,7 @@ Names are resolved lazily so that importing the package stays cheap.
 
 from __future__ import annotations
 
-import importlib
+from apro3d.box_ops.lazy import lazy_exports
 
 _EXPORTS = {
     "KittiDataset": "dataset",
@@ -21,13 +21,4 @@ _EXPORTS = {
     "read_result_file": "labels",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -7,7 +7,7 @@ lazily so that importing the package stays cheap (no numba compile, no table loa
 
 from __future__ import annotations
 
-import importlib
+from apro3d.box_ops.lazy import lazy_exports
 
 _EXPORTS = {
     "NuScenesTables": "tables",
@@ -30,17 +30,4 @@ _EXPORTS = {
     "CATEGORY_TO_DETECTION_NAME": "constants",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)
