@@ -116,7 +116,7 @@ def run_demo(out: Path, minutes: float = 8.0, *, config: str = "synthetic/apro3d
           f"({len(dataset)} training frames, batch {cfg.train.batch_size})")
     step_s = _seconds_per_step(cfg, dataset)
     budget_s = minutes * 60.0
-    steps = max(4, int(0.95 * budget_s / step_s))
+    steps = max(4, int(0.9 * budget_s / step_s))  # margin: steady steps run a little slower
     steps_per_epoch = len(dataset) // cfg.train.batch_size
     epochs = -(-steps // steps_per_epoch)
     train_cfg = dataclasses.replace(cfg.train, epochs=epochs, max_steps=steps, max_minutes=minutes, log_every=1)
