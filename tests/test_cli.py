@@ -27,7 +27,7 @@ def tiny_data(tmp_path_factory) -> Path:
 
 
 def _overrides(root: Path) -> list[str]:
-    sets = [f"data.root={root}", "train.epochs=1", "train.batch_size=2", "train.progress=false",
+    sets = [f"data.root={root}", "train.epochs=1", "train.batch_size=1", "train.progress=false",
             "model.refiner.targets.rois_per_frame=16"]
     return [x for s in sets for x in ("--set", s)]
 
@@ -43,7 +43,7 @@ def trained(tiny_data, tmp_path_factory) -> Path:
 def test_train_writes_checkpoint_log_and_resolved_config(trained):
     assert (trained / "last.pt").is_file() and (trained / "epoch_1.pt").is_file()
     log = [json.loads(line) for line in (trained / "train_log.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in log] == [1]
+    assert [r["step"] for r in log] == [1, 2]
     assert np.isfinite(log[0]["loss"]) and "rpn.rpn_cls" in log[0]
     assert "architecture: apro3d" in (trained / "config.yaml").read_text()
 
@@ -57,7 +57,7 @@ def test_resume_continues_where_it_stopped(trained, tiny_data):
     # same config: nothing left to do, the step count stays
     assert main(["train", str(CONFIG), "--out", str(trained), "--resume", *_overrides(tiny_data)]) == 0
     log = (trained / "train_log.jsonl").read_text().splitlines()
-    assert len(log) == 1
+    assert len(log) == 2
 
 
 @pytest.mark.slow
@@ -87,6 +87,32 @@ def test_eval_and_predict_with_render(trained, tiny_data, tmp_path, capsys):
 
     scene = trimesh.load(out / "000002.glb")
     assert (out / "000002.glb").read_bytes()[:4] == b"glTF" and len(scene.geometry) >= 1
+
+
+@pytest.mark.slow
+def test_python_api_round_trip(trained, tiny_data, tmp_path):
+    from apro3d.app.checkpoint import save_checkpoint
+    from apro3d.app.detector import Detector
+
+    points = np.fromfile(tiny_data / "training" / "velodyne" / "000002.bin", dtype=np.float32).reshape(-1, 4)
+    det = Detector.from_checkpoint(trained / "last.pt")
+    first = det.predict(points)
+    save_checkpoint(tmp_path / "again.pt", det.state())
+    again = Detector.from_checkpoint(tmp_path / "again.pt").predict(points)
+    np.testing.assert_array_equal(first.boxes, again.boxes)
+    np.testing.assert_array_equal(first.scores, again.scores)
+    np.testing.assert_array_equal(first.names, again.names)
+    # an untrained detector of the same config predicts something else (the weights were loaded)
+    fresh = Detector.from_config(det.config).model.state_dict()
+    assert any(not torch_equal(v, det.model.state_dict()[k]) for k, v in fresh.items() if v.is_floating_point())
+    with pytest.raises(ValueError, match=r"points: expected shape \(N, 4\)"):
+        det.predict(points[:, :3])
+
+
+def torch_equal(a, b) -> bool:
+    import torch
+
+    return bool(torch.equal(a, b))
 
 
 def _error_line(capsys) -> str:

@@ -93,3 +93,28 @@ def test_resume_refuses_another_architecture(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="not a readable checkpoint"):
         load_checkpoint(tmp_path / "junk.pt")
+
+
+def test_tensorboard_without_the_package_is_a_clear_error(tmp_path, monkeypatch):
+    sys.path.insert(0, str(WORKER.parent))
+    try:
+        import _ddp_worker as w
+    finally:
+        sys.path.pop(0)
+    from apro3d.app.optim import OptimConfig
+    from apro3d.app.trainer import Trainer, TrainConfig
+
+    import apro3d.app.trainer as trainer_module
+
+    real_import = trainer_module.importlib.import_module
+
+    def no_tensorboard(name, *args, **kwargs):
+        if name.startswith(("torch.utils.tensorboard", "tensorboard")):
+            raise ImportError("no tensorboard here")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(trainer_module.importlib, "import_module", no_tensorboard)
+    with pytest.raises(ValueError, match="train.tensorboard"):
+        Trainer(torch.nn.Linear(4, 1), w.Data(), w.collate, w.loss_fn,
+                train=TrainConfig(tensorboard=True, progress=False), optim=OptimConfig(),
+                out_dir=tmp_path, architecture="tiny")

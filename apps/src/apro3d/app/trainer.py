@@ -11,6 +11,7 @@ model's own randomness (ROI sampling, dropout) uses torch's generator, whose sta
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import signal
@@ -115,6 +116,12 @@ class Trainer:
                              f"got {train.batch_size}")
         if len(dataset) == 0:
             raise ValueError("dataset: expected at least one sample, got an empty dataset")
+        if train.tensorboard:
+            try:
+                importlib.import_module("torch.utils.tensorboard")  # needs the optional tensorboard package
+            except ImportError:
+                raise ValueError("train.tensorboard: true needs the tensorboard package "
+                                 "(pip install tensorboard); set it to false or install it") from None
         self.cfg, self.optim_cfg = train, optim
         self.local_batch = train.batch_size // self.ctx.world_size
         self.dataset, self.collate, self.loss_fn = dataset, collate, loss_fn
