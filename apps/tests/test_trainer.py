@@ -101,10 +101,9 @@ def test_tensorboard_without_the_package_is_a_clear_error(tmp_path, monkeypatch)
         import _ddp_worker as w
     finally:
         sys.path.pop(0)
-    from apro3d.app.optim import OptimConfig
-    from apro3d.app.trainer import Trainer, TrainConfig
-
     import apro3d.app.trainer as trainer_module
+    from apro3d.app.optim import OptimConfig
+    from apro3d.app.trainer import TrainConfig, Trainer
 
     real_import = trainer_module.importlib.import_module
 
