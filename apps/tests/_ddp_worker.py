@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from apro3d.app.optim import OptimConfig
-from apro3d.app.trainer import TrainConfig, Trainer
+from apro3d.app.trainer import TrainConfig, Trainer, finish_distributed
 
 
 class Data:
@@ -49,6 +49,7 @@ def main():
     rank = int(os.environ.get("RANK", "0"))
     torch.save({k: v.detach().clone() for k, v in trainer.module.state_dict().items()},
                os.path.join(out, f"params_rank{rank}.pt"))
+    finish_distributed()
 
 
 if __name__ == "__main__":

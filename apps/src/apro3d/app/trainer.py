@@ -30,7 +30,7 @@ from torch.utils.data import DistributedSampler
 from .checkpoint import load_checkpoint, save_checkpoint
 from .optim import OptimConfig, build_optimizer
 
-__all__ = ["TrainConfig", "Trainer", "EpochDataset", "distributed_context"]
+__all__ = ["TrainConfig", "Trainer", "EpochDataset", "distributed_context", "finish_distributed"]
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,17 @@ def distributed_context() -> _Dist:
     else:
         device = torch.device("cpu")
     return _Dist(rank=rank, world_size=dist.get_world_size(), device=device)
+
+
+def finish_distributed() -> None:
+    """Leave the process group cleanly (all ranks meet first); a no-op in a single process.
+
+    Without it gloo's threads can still be alive at interpreter exit and abort the process
+    ("terminate called without an active exception") after a successful run.
+    """
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
 
 
 class Trainer:

@@ -14,7 +14,7 @@ from .experiment import (
     ensure_synthetic,
     model_loss,
 )
-from .trainer import Trainer
+from .trainer import Trainer, finish_distributed
 
 __all__ = ["make_trainer", "train"]
 
@@ -29,9 +29,12 @@ def make_trainer(cfg: AppConfig, out: str | os.PathLike) -> Trainer:
 
 def train(cfg: AppConfig, out: str | os.PathLike, *, resume: bool = False) -> dict:
     trainer = make_trainer(cfg, out)
-    if resume:
-        last = Path(out) / "last.pt"
-        if not last.is_file():
-            raise ValueError(f"--resume: no checkpoint {last} to resume from")
-        trainer.resume(last)
-    return trainer.fit()
+    try:
+        if resume:
+            last = Path(out) / "last.pt"
+            if not last.is_file():
+                raise ValueError(f"--resume: no checkpoint {last} to resume from")
+            trainer.resume(last)
+        return trainer.fit()
+    finally:
+        finish_distributed()
