@@ -55,9 +55,8 @@ def _python_backward_path(monkeypatch):
     return ops
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the unshimmed failure only exists where torch has no CUDA")
 def test_cpu_backward_fails_without_shim_on_python_path(monkeypatch):
-    if torch.cuda.is_available():
-        pytest.skip("the unshimmed failure only exists where torch has no CUDA")
     ops = _python_backward_path(monkeypatch)
     monkeypatch.setattr(ops, "indice_conv_backward", ops.indice_conv_backward.original)
     with pytest.raises(AssertionError, match="CUDA"):
