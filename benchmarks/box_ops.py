@@ -16,12 +16,12 @@ IoU within 1e-6, NMS and points-in-boxes exactly equal; a mismatch aborts the be
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import numba
 import numpy as np
 import shapely
+from _timing import median_ms, one_and_all_threads
 
 from apro3d.box_ops import iou_3d, iou_bev, nms_bev, points_in_boxes
 
@@ -254,24 +254,6 @@ def shapely_points_in_boxes(points, boxes):
 # ------------------------------------------------------------------------------------------------
 # timing
 # ------------------------------------------------------------------------------------------------
-def median_ms(fn, runs: int) -> float:
-    fn()
-    times = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
-
-
-def ours_both(fn, runs: int) -> tuple[float, float]:
-    all_cores = numba.config.NUMBA_NUM_THREADS
-    numba.set_num_threads(1)
-    one = median_ms(fn, runs)
-    numba.set_num_threads(all_cores)
-    return one, median_ms(fn, runs)
-
-
 def fmt(ms: float | None) -> str:
     if ms is None:
         return "–"
@@ -290,7 +272,7 @@ def main() -> None:
     rows = []
 
     def add(name, ours, shapely_fn, numpy_fn, target):
-        one, allc = ours_both(ours, runs)
+        one, allc = one_and_all_threads(ours, runs)
         base = []
         for fn in (shapely_fn, numpy_fn):
             t = time.perf_counter()

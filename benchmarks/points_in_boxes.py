@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numba
 import numpy as np
+from _timing import median_ms, one_and_all_threads
 
 from apro3d.box_ops import camera_to_lidar, points_in_boxes, points_in_boxes_mask
 
@@ -88,24 +87,6 @@ def numpy_first(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return np.where(mask.any(axis=1), mask.argmax(axis=1), -1)
 
 
-def median_ms(fn, runs: int) -> float:
-    fn()
-    times = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
-
-
-def both(fn, runs: int) -> tuple[float, float]:
-    cores = numba.config.NUMBA_NUM_THREADS
-    numba.set_num_threads(1)
-    one = median_ms(fn, runs)
-    numba.set_num_threads(cores)
-    return one, median_ms(fn, runs)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=7)
@@ -127,8 +108,8 @@ def main() -> None:
                 raise SystemExit(f"{m} boxes, {dtype.__name__}: ours and the numpy brute force disagree")
             inside = int(ref.any(axis=1).sum())
             name = f"{len(p) // 1000}k x {m} {np.dtype(dtype).name}"
-            first = both(lambda p=p, b=b: points_in_boxes(p, b), args.runs)
-            mask = both(lambda p=p, b=b: points_in_boxes_mask(p, b), args.runs)
+            first = one_and_all_threads(lambda p=p, b=b: points_in_boxes(p, b), args.runs)
+            mask = one_and_all_threads(lambda p=p, b=b: points_in_boxes_mask(p, b), args.runs)
             base = median_ms(lambda p=p, b=b: numpy_first(p, b), max(3, args.runs // 2))
             rows.append((name, inside, *first, *mask, base))
     print(f"frame {args.frame}: {len(points)} points, {len(gt)} labelled boxes; "
