@@ -193,3 +193,40 @@ def test_visualize_attention(trained, tmp_path):
     assert [c["source"] for c in calls[: len(cfg.sources)]] == [s.name for s in cfg.sources]
     for c in calls:
         torch.testing.assert_close(c["weights"].sum(1), torch.ones(r, cfg.attention_dim))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["second", "parta2", "parta2_rfe", "pointrcnn", "pointrcnn_rfe"])
+def test_every_architecture_trains_evaluates_and_predicts_through_the_cli(name, tiny_data, tmp_path):
+    """The shipped synthetic config of each other architecture through ``train`` (2 steps), ``eval``
+    (KITTI files + metric for the 2 val frames) and ``predict``; the checkpoint names its
+    architecture and a detector rebuilt from it predicts what the CLI wrote."""
+    import torch
+
+    from apro3d.app.detector import Detector
+
+    config = ROOT / "configs" / "synthetic" / f"{name}.yaml"
+    sets = [f"data.root={tiny_data}", "train.epochs=1", "train.batch_size=1", "train.progress=false"]
+    if name != "second":
+        sets.append("model.refiner.targets.rois_per_frame=16")
+    run = tmp_path / "run"
+    assert main(["train", str(config), "--out", str(run), *[x for s in sets for x in ("--set", s)]]) == 0
+    log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2] and all(np.isfinite(r["loss"]) for r in log)
+    assert f"architecture: {name}\n" in (run / "config.yaml").read_text()
+    assert torch.load(run / "last.pt", map_location="cpu", weights_only=False)["architecture"] == name
+
+    metrics = tmp_path / "m.json"
+    assert main(["eval", "--checkpoint", str(run / "last.pt"), "--out", str(tmp_path / "ev"),
+                 "--save-json", str(metrics)]) == 0
+    res = json.loads(metrics.read_text())
+    assert 0.0 <= res["Car"]["3d"]["R40"]["moderate"] <= 100.0
+    assert sorted(p.name for p in (tmp_path / "ev" / "final").iterdir()) == ["000002.txt", "000003.txt"]
+
+    bin_path = tiny_data / "training" / "velodyne" / "000002.bin"
+    out = tmp_path / "pred"
+    assert main(["predict", "--checkpoint", str(run / "last.pt"), str(bin_path), "--out", str(out)]) == 0
+    written = json.loads((out / "000002.json").read_text())["detections"]
+    points = np.fromfile(bin_path, dtype=np.float32).reshape(-1, 4)
+    again = Detector.from_checkpoint(run / "last.pt").predict(points)
+    assert len(written) == len(again.scores)
