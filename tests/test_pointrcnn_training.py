@@ -133,10 +133,11 @@ def test_pointrcnn_overfits_two_frames():
     Why not 0.7 after NMS: the head's confidence is PointRCNN's ``cls`` type (label 1 above 3D IoU
     0.6, 0 below 0.45, no loss in between), so it says "car or not" and does not rank localisation;
     an ROI in the unsupervised 0.45-0.6 band can outscore the tight ones and survive NMS 0.1. Measured
-    with this seeded setting on this code (idle and shared 2-core CPU, four runs; the numba / torch
-    reductions are not bit-reproducible, so trajectories differ): best refined box per car before NMS
-    0.94 / 0.83 / 0.86 / 0.91, 0.93 / 0.77 / 0.93 / 0.86, 0.93 / 0.90 / 0.87 / 0.91 (lowest proposal
-    0.75); after NMS the lowest car was 0.63-0.73 in every run. With 140 steps one car was missed even at
+    on this code (shared 2-core CPU; the numba / torch reductions are not bit-reproducible, so
+    trajectories differ), best refined box per car before NMS: 0.94 / 0.83 / 0.86 / 0.91 with this
+    setting, 0.93 / 0.77 / 0.93 / 0.86 with a head learning rate of 0.01, 0.93 / 0.90 / 0.87 / 0.91
+    with 32 ROIs per frame (lowest best proposal 0.75); after NMS the lowest car was 0.63-0.73 in each,
+    and 0.63 in both runs of the previous session. With 140 steps one car was missed even at
     0.5: PointNet++'s point-wise boxes need far longer than SECOND's anchors (test_second_learning.py:
     100 steps). About 2 minutes on an idle 2-core machine (~0.35 s a step)."""
     torch.manual_seed(0)
