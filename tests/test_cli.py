@@ -26,9 +26,10 @@ def tiny_data(tmp_path_factory) -> Path:
     return root
 
 
-def _overrides(root: Path) -> list[str]:
-    sets = [f"data.root={root}", "train.epochs=1", "train.batch_size=1", "train.progress=false",
-            "model.refiner.targets.rois_per_frame=16"]
+def _overrides(root: Path, refiner: bool = True) -> list[str]:
+    sets = [f"data.root={root}", "train.epochs=1", "train.batch_size=1", "train.progress=false"]
+    if refiner:
+        sets.append("model.refiner.targets.rois_per_frame=16")
     return [x for s in sets for x in ("--set", s)]
 
 
@@ -206,11 +207,8 @@ def test_every_architecture_trains_evaluates_and_predicts_through_the_cli(name, 
     from apro3d.app.detector import Detector
 
     config = ROOT / "configs" / "synthetic" / f"{name}.yaml"
-    sets = [f"data.root={tiny_data}", "train.epochs=1", "train.batch_size=1", "train.progress=false"]
-    if name != "second":
-        sets.append("model.refiner.targets.rois_per_frame=16")
     run = tmp_path / "run"
-    assert main(["train", str(config), "--out", str(run), *[x for s in sets for x in ("--set", s)]]) == 0
+    assert main(["train", str(config), "--out", str(run), *_overrides(tiny_data, refiner=name != "second")]) == 0
     log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2] and all(np.isfinite(r["loss"]) for r in log)
     assert f"architecture: {name}\n" in (run / "config.yaml").read_text()

@@ -95,28 +95,17 @@ def _train(det: TwoStageDetector, points, gt, steps: int, rpn_lr: float, refiner
     return losses
 
 
-def _recall(dets, gt, threshold: float) -> float:
-    """Share of the GT boxes with a detection at BEV IoU >= threshold."""
-    hit, total = 0, 0
-    for b, d in enumerate(dets):
-        g = gt.boxes[b][gt.valid[b]]
-        total += len(g)
-        if len(d) and len(g):
-            hit += int((iou_bev(d.boxes[:, :7], g).max(0).values >= threshold).sum())
-    return hit / total
-
-
-def _recall_before_nms(boxes, valid, gt, threshold: float) -> tuple[float, list[float]]:
-    """OpenPCDet's ``recall_roi`` / ``recall_rcnn`` for two-stage models (``generate_recall_record``
-    on the ROIs and on every ROI's refined box, before the score threshold and NMS), with BEV IoU:
-    the share of GT boxes some box reaches, and each GT box's best IoU."""
+def _recall(frame_boxes, gt, threshold: float) -> tuple[float, list[float]]:
+    """Share of the GT boxes that some box of their frame reaches at BEV IoU >= threshold, and each GT
+    box's best IoU. On the proposals and on every proposal's refined box (before the score threshold
+    and NMS) this is OpenPCDet's ``recall_roi`` / ``recall_rcnn`` for two-stage models
+    (``generate_recall_record``), with BEV IoU; on the final detections, recall after NMS."""
     hit, total, best = 0, 0, []
-    for b in range(len(boxes)):
+    for b, d in enumerate(frame_boxes):
         g = gt.boxes[b][gt.valid[b]]
-        d = boxes[b][valid[b]][:, :7]
         total += len(g)
         if len(g):
-            m = iou_bev(d, g).max(0).values if len(d) else torch.zeros(len(g))
+            m = iou_bev(d[:, :7], g).max(0).values if len(d) else torch.zeros(len(g))
             hit += int((m >= threshold).sum())
             best += m.tolist()
     return hit / total, best
@@ -151,15 +140,13 @@ def test_pointrcnn_overfits_two_frames():
     det.eval()
     with torch.no_grad():
         out = det(points, 2)
-    props = out.rpn.proposals
-    recall_roi, best_roi = _recall_before_nms(props.boxes, props.valid, gt, 0.7)
-    recall_rcnn, best_rcnn = _recall_before_nms(out.refined.boxes, out.refined.valid, gt, 0.7)
+    props, refined = out.rpn.proposals, out.refined
+    recall_roi, best_roi = _recall([props.boxes[b][props.valid[b]] for b in range(2)], gt, 0.7)
+    recall_rcnn, best_rcnn = _recall([refined.boxes[b][refined.valid[b]] for b in range(2)], gt, 0.7)
     assert recall_roi == 1.0, best_roi
     assert recall_rcnn == 1.0, best_rcnn
-    dets = det.predict(points, 2)
-    best = [iou_bev(d.boxes[:, :7], gt.boxes[b][gt.valid[b]]).max(0).values.tolist() if len(d) else []
-            for b, d in enumerate(dets)]
-    assert _recall(dets, gt, 0.5) == 1.0, best
+    recall_final, best_final = _recall([d.boxes for d in det.predict(points, 2)], gt, 0.5)
+    assert recall_final == 1.0, best_final
 
 
 def _matched_iou(out, gt):
