@@ -1,4 +1,4 @@
-"""Repository-wide pytest configuration: markers and shared data locations."""
+"""Repository-wide pytest configuration: markers and the test data (tests/data, see its README)."""
 
 from __future__ import annotations
 
@@ -10,17 +10,13 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parent
 
 
-def _find_shared_data() -> Path:
-    """APRO3D_SHARED_DATA, else ../shared/data beside the checkout, else the workplace's copy."""
-    if "APRO3D_SHARED_DATA" in os.environ:
-        return Path(os.environ["APRO3D_SHARED_DATA"])
-    for candidate in (REPO_ROOT.parent / "shared" / "data", Path("/work/shared/data")):
-        if candidate.is_dir():
-            return candidate
-    return REPO_ROOT.parent / "shared" / "data"
+def _test_data() -> Path:
+    """tests/data of this checkout, or the copy named by APRO3D_TEST_DATA (same layout)."""
+    override = os.environ.get("APRO3D_TEST_DATA")
+    return Path(override) if override else REPO_ROOT / "tests" / "data"
 
 
-SHARED_DATA = _find_shared_data()
+TEST_DATA = _test_data()
 
 
 def _cuda_available() -> bool:
@@ -42,9 +38,12 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    if not SHARED_DATA.is_dir():
-        pytest.fail(f"shared test data not found at {SHARED_DATA} (set APRO3D_SHARED_DATA)")
-    return SHARED_DATA
+    """The test data folder: kitti_samples/, nuscenes_samples/, reference/."""
+    if not TEST_DATA.is_dir():
+        where = "APRO3D_TEST_DATA" if "APRO3D_TEST_DATA" in os.environ else "the checkout"
+        pytest.fail(f"test data not found at {TEST_DATA} (from {where}); tests/data is part of the "
+                    "repository: restore it with git, or point APRO3D_TEST_DATA at a copy of it")
+    return TEST_DATA
 
 
 @pytest.fixture(scope="session")
@@ -60,3 +59,16 @@ def nuscenes_samples(shared_data: Path) -> Path:
 @pytest.fixture(scope="session")
 def reference_dir(shared_data: Path) -> Path:
     return shared_data / "reference"
+
+
+@pytest.fixture(scope="session")
+def kitti_root() -> Path:
+    """A full KITTI object dataset, for the checks on frames whose full scans the repo cannot carry."""
+    root = os.environ.get("APRO3D_KITTI_ROOT")
+    if not root:
+        pytest.skip("needs full KITTI scans that tests/data does not carry: set APRO3D_KITTI_ROOT to a "
+                    "KITTI object dataset root (training/velodyne, training/label_2, training/calib)")
+    path = Path(root)
+    if not (path / "training" / "velodyne").is_dir():
+        pytest.fail(f"APRO3D_KITTI_ROOT: expected a KITTI root with training/velodyne, got {path}")
+    return path

@@ -1,9 +1,8 @@
-"""KITTI camera <-> LiDAR frames, checked on the real frames in the shared test data.
+"""KITTI camera <-> LiDAR frames, checked on the real frames of tests/data.
 
-Oracles: the per-box point counts of the shared data README's "Facts summary" (computed by
-independent code and matching the published OpenPCDet / mmdetection3d counts), the official
-velodyne_reduced crops (the points projecting into image_2), and the KITTI devkit's definition of
-a label box's corners.
+Oracles: the per-box point counts of tests/data/README.md (independent brute-force counts matching
+the published OpenPCDet / mmdetection3d counts), the official velodyne_reduced crops (the points
+projecting into image_2), and the KITTI devkit's definition of a label box's corners.
 """
 
 from __future__ import annotations
@@ -30,7 +29,8 @@ from apro3d.box_ops import (
     rect_points_to_lidar,
 )
 
-# class:points_in_box for every labelled object (DontCare left out), in label-file order
+# class:points_in_box over the full scan for every labelled object (DontCare left out), in label-file
+# order; 000134 and 007347 have no full scan anywhere, theirs are counted on velodyne_reduced
 FACTS = {
     "000000": "Pedestrian:377",
     "000001": "Truck:71, Car:9, Cyclist:18",
@@ -62,8 +62,13 @@ FACTS = {
               "Car:11, Car:3",
     "007347": "Car:84, Car:27, Cyclist:20, Pedestrian:4, Pedestrian:12",
 }
-REDUCED_ONLY = {"000134", "007347"}
-# points of the full scan inside image_2's field of view (README "in image FOV" column)
+# the same counted on velodyne_reduced where a box reaches past the image edge; for every other frame
+# of ImageSets/sample.txt each box lies wholly in the image and the counts are those of FACTS
+REDUCED_FACTS = {
+    "000008": "Car:1325, Car:1900, Car:881, Car:659, Car:55, Car:162",
+    "000010": "Car:304, Car:1013, Pedestrian:23, Car:340, Car:48, Car:242, Car:50, Car:33, Car:20",
+}
+# points of the full scan inside image_2's field of view
 IN_FOV = {"000000": 20285, "000001": 18630, "000002": 20210, "000003": 18911, "000004": 19063,
           "000005": 19962, "000006": 19473, "000007": 19423, "000008": 17238, "000009": 19411,
           "000010": 16464, "000021": 19824, "000076": 20061, "000142": 16565, "000217": 19137,
@@ -97,20 +102,53 @@ def read_scan(path):
     return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
 
 
+def frame_ids(kitti_samples, split):
+    return (kitti_samples / "ImageSets" / f"{split}.txt").read_text().split()
+
+
 @pytest.fixture(scope="module")
 def calibs(kitti_samples):
     return {fid: read_calib(kitti_samples / "training" / "calib" / f"{fid}.txt") for fid in FACTS}
 
 
-@pytest.mark.parametrize("frame", sorted(FACTS))
+def counts_in_boxes(root, calib, frame, kind):
+    names, cam = read_labels(root / "training" / "label_2" / f"{frame}.txt")
+    points = read_scan(root / "training" / kind / f"{frame}.bin")
+    counts = points_in_boxes_mask(points, camera_to_lidar(cam, calib)).sum(axis=0)
+    return ", ".join(f"{n}:{c}" for n, c in zip(names, counts, strict=True))
+
+
+def test_the_shipped_frames_are_the_listed_ones(kitti_samples):
+    sample, full = frame_ids(kitti_samples, "sample"), frame_ids(kitti_samples, "full_scan")
+    assert sample == ["000000", "000001", "000002", "000003", "000004", "000005", "000006", "000007",
+                      "000008", "000009", "000010", "000134", "007347"]
+    assert full == ["000006", "000008"]
+    assert sorted(frame_ids(kitti_samples, "labelled")) == sorted(FACTS)
+
+
+@pytest.mark.parametrize("frame", ["000000", "000001", "000002", "000003", "000004", "000005", "000006",
+                                   "000007", "000008", "000009", "000010", "000134", "007347"])
 def test_real_labels_contain_their_points(kitti_samples, calibs, frame):
-    names, cam = read_labels(kitti_samples / "training" / "label_2" / f"{frame}.txt")
-    kind = "velodyne_reduced" if frame in REDUCED_ONLY else "velodyne"
-    points = read_scan(kitti_samples / "training" / kind / f"{frame}.bin")
-    boxes = camera_to_lidar(cam, calibs[frame])
-    counts = points_in_boxes_mask(points, boxes).sum(axis=0)
-    got = ", ".join(f"{n}:{c}" for n, c in zip(names, counts, strict=True))
-    assert got == FACTS[frame]
+    got = counts_in_boxes(kitti_samples, calibs[frame], frame, "velodyne_reduced")
+    assert got == REDUCED_FACTS.get(frame, FACTS[frame])
+
+
+@pytest.mark.parametrize("frame", ["000006", "000008"])
+def test_real_labels_contain_their_points_full_scan(kitti_samples, calibs, frame):
+    assert counts_in_boxes(kitti_samples, calibs[frame], frame, "velodyne") == FACTS[frame]
+
+
+def test_frames_without_a_full_scan_here(kitti_root, kitti_samples, calibs):
+    """The labelled frames whose full scans tests/data leaves out, against a KITTI copy that has them."""
+    checked = 0
+    for frame in sorted(IN_FOV):
+        if frame in ("000006", "000008"):
+            continue
+        assert counts_in_boxes(kitti_root, calibs[frame], frame, "velodyne") == FACTS[frame], frame
+        points = read_scan(kitti_root / "training" / "velodyne" / f"{frame}.bin")
+        assert fov_mask(kitti_samples, calibs[frame], frame, points).sum() == IN_FOV[frame], frame
+        checked += 1
+    assert checked == 15
 
 
 def devkit_corners_rect(cam):
@@ -144,19 +182,23 @@ def test_lidar_boxes_have_the_devkit_corners(kitti_samples, calibs, frame):
         assert set(d[front].argmin(axis=1)) == set(front)
 
 
-@pytest.mark.parametrize("frame", sorted(IN_FOV))
-def test_projection_reproduces_the_official_fov_crop(kitti_samples, calibs, frame):
+def fov_mask(kitti_samples, calib, frame, points):
+    """The points that project into image_2 (its size from tests/data's image_shapes.json)."""
     shapes = json.loads((kitti_samples / "image_shapes.json").read_text())
     width, height = shapes[f"training/{frame}"]["width_height"]
-    points = read_scan(kitti_samples / "training" / "velodyne" / f"{frame}.bin")
-    rect = lidar_points_to_rect(points, calibs[frame])
-    uv, depth = project_to_image(rect, calibs[frame]["P2"], return_depth=True)
+    rect = lidar_points_to_rect(points, calib)
+    uv, depth = project_to_image(rect, calib["P2"], return_depth=True)
     assert uv.shape == (len(points), 2) and depth.shape == (len(points),)
-    keep = (rect[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    return (rect[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+
+
+@pytest.mark.parametrize("frame", ["000006", "000008"])
+def test_projection_reproduces_the_official_fov_crop(kitti_samples, calibs, frame):
+    points = read_scan(kitti_samples / "training" / "velodyne" / f"{frame}.bin")
+    keep = fov_mask(kitti_samples, calibs[frame], frame, points)
     assert keep.sum() == IN_FOV[frame]
-    reduced = kitti_samples / "training" / "velodyne_reduced" / f"{frame}.bin"
-    if reduced.exists():
-        np.testing.assert_array_equal(points[keep], read_scan(reduced))
+    np.testing.assert_array_equal(points[keep], read_scan(kitti_samples / "training" / "velodyne_reduced"
+                                                          / f"{frame}.bin"))
 
 
 def test_project_to_image_by_hand():

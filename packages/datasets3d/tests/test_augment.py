@@ -121,7 +121,7 @@ def test_transform_argument_errors(make, match):
 # ---------------------------------------------------------------------------------- GT database
 @pytest.fixture(scope="module")
 def kitti(kitti_samples):
-    return KittiDataset(kitti_samples, split="sample", classes=CLASSES)
+    return KittiDataset(kitti_samples, split="sample", classes=CLASSES, velodyne="velodyne_reduced")
 
 
 @pytest.fixture(scope="module")
@@ -130,9 +130,10 @@ def database(kitti):
 
 
 def test_database_holds_each_object_with_its_points(database, kitti):
-    # the data README lists per-box counts; Car/Pedestrian/Cyclist objects of 000008: six cars
+    # tests/data/README.md lists per-box counts; Car/Pedestrian/Cyclist objects of 000008: six cars
+    # (on its velodyne_reduced, which cuts the first and third where they leave the image)
     rows = np.nonzero(database.frame_ids == "000008")[0]
-    assert database.num_points[rows].tolist() == [6035, 1900, 1041, 659, 55, 162]
+    assert database.num_points[rows].tolist() == [1325, 1900, 881, 659, 55, 162]
     assert set(database.names) == set(CLASSES)
     expected = sum(int(np.isin(kitti.read_frame(i).names, CLASSES).sum()) for i in kitti.frame_ids)
     assert len(database) == expected

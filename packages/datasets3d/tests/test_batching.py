@@ -53,7 +53,7 @@ def test_collate_errors():
 
 
 def test_torch_dataset_with_kitti_and_dataloader(kitti_samples):
-    ds = KittiDataset(kitti_samples, split="sample")
+    ds = KittiDataset(kitti_samples, split="sample", velodyne="velodyne_reduced")
     aug = Compose([RandomFlipX(), RandomRotation(), RandomScaling()])
     pcr = (0.0, -40.0, -3.0, 70.4, 40.0, 1.0)
     t = TorchFrameDataset(ds, aug, seed=3, point_cloud_range=pcr)
@@ -80,7 +80,7 @@ def test_torch_dataset_with_kitti_and_dataloader(kitti_samples):
 def _sampling_pipeline(kitti_samples):
     from apro3d.datasets3d.augment import GTSampler, build_gt_database
 
-    ds = KittiDataset(kitti_samples, split="sample")
+    ds = KittiDataset(kitti_samples, split="sample", velodyne="velodyne_reduced")
     small = [ds[i] for i in range(3)]
     db = build_gt_database(small, classes=ds.classes)  # runs numba's parallel kernels in this process
     return TorchFrameDataset(small, Compose([GTSampler(db, ds.classes, {"Car": 8}), RandomFlipX()]), seed=2)

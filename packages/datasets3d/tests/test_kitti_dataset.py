@@ -1,4 +1,4 @@
-"""KittiDataset on the 17 real KITTI frames: counts, boxes with points, the official FOV crop, errors."""
+"""KittiDataset on the real KITTI frames of tests/data: counts, boxes with points, the official FOV crop, errors."""
 
 from __future__ import annotations
 
@@ -15,53 +15,67 @@ from apro3d.datasets3d.kitti.dataset import kitti_difficulty, read_png_shape, re
 
 ALL = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc")
 
-# From the data README ("Facts summary"): points of the full scan inside each labelled 3D box.
+# From tests/data/README.md: points inside each labelled 3D box, counted on the frame's
+# velodyne_reduced (ImageSets/sample.txt) and, for ImageSets/full_scan.txt, on the full scan.
 POINTS_IN_BOXES = {
     "000000": [377], "000001": [71, 9, 18], "000002": [1349, 67], "000003": [674], "000004": [78, 26],
     "000005": [70], "000006": [9, 64, 321, 26], "000007": [182, 20, 5, 25],
-    "000008": [6035, 1900, 1041, 659, 55, 162], "000009": [215, 4, 1],
-    "000010": [1619, 1013, 23, 340, 48, 242, 50, 33, 20],
-    "000021": [1500, 833, 227, 972, 176, 112, 49, 26],
-    "000076": [621, 281, 143, 378, 153, 121, 72, 86, 57],
-    "000142": [332, 894, 3236, 837, 297, 38, 30, 22, 43, 18, 135, 1186, 442, 329],
-    "000217": [2585, 614, 45, 126, 18, 697, 599, 10],
-    "004139": [66, 27, 109, 10, 3, 85, 127, 64, 85, 26, 20, 86, 64, 370, 297, 40, 44, 79, 23, 11, 14, 8],
-    "004747": [80, 93, 76, 7, 70, 19, 26, 75, 126, 46, 45, 306, 199, 303, 523, 152, 486, 365, 257, 398],
+    "000008": [1325, 1900, 881, 659, 55, 162], "000009": [215, 4, 1],
+    "000010": [304, 1013, 23, 340, 48, 242, 50, 33, 20],
+    "000134": [570, 160, 81, 92, 36, 31, 40, 48, 46, 155, 54, 91, 64, 11, 3],
+    "007347": [84, 27, 20, 4, 12],
 }
-FOV_POINTS = {"000010": 16464, "000021": 19824, "000076": 20061, "000142": 16565, "000217": 19137,
-              "004139": 20069, "004747": 20139}
+POINTS_IN_BOXES_FULL_SCAN = {"000006": [9, 64, 321, 26], "000008": [6035, 1900, 1041, 659, 55, 162]}
+FOV_POINTS = {"000006": 19473, "000008": 17238}
 
 
 @pytest.fixture(scope="module")
 def sample(kitti_samples):
-    return KittiDataset(kitti_samples, split="sample", classes=ALL)
+    return KittiDataset(kitti_samples, split="sample", classes=ALL, velodyne="velodyne_reduced")
 
 
-def test_split_and_counts(sample, kitti_samples):
-    assert len(sample) == 17
+@pytest.fixture(scope="module")
+def full_scan(kitti_samples):
+    return KittiDataset(kitti_samples, split="full_scan", classes=ALL)
+
+
+def test_split_and_counts(sample, full_scan, kitti_samples, tmp_path):
+    assert len(sample) == 13
     assert sample.frame_ids == sorted(POINTS_IN_BOXES)
-    assert len(KittiDataset(kitti_samples, split="reduced_only.txt")) == 2
-    test = KittiDataset(kitti_samples, split="test")
+    assert full_scan.frame_ids == sorted(POINTS_IN_BOXES_FULL_SCAN)
+    assert len(KittiDataset(kitti_samples, split="labelled.txt")) == 19
+    # the "test" split reads testing/ and has no labels
+    (tmp_path / "ImageSets").mkdir()
+    (tmp_path / "ImageSets" / "test.txt").write_text("000003\n")
+    for sub in ("velodyne", "calib"):
+        (tmp_path / "testing" / sub).mkdir(parents=True)
+    shutil.copy(kitti_samples / "training/velodyne_reduced/000003.bin", tmp_path / "testing/velodyne")
+    shutil.copy(kitti_samples / "training/calib/000003.txt", tmp_path / "testing/calib")
+    test = KittiDataset(tmp_path, split="test", image_shapes={"000003": (375, 1242)})
     assert test.folder.name == "testing" and len(test) == 1
+    f = test.read_frame("000003")
+    assert f.num_boxes == 0 and len(f.points) == 18911
 
 
-def test_every_labelled_box_holds_exactly_the_published_points(sample):
-    for frame_id, counts in POINTS_IN_BOXES.items():
-        f = sample.read_frame(frame_id)
-        assert f.points.dtype == np.float32 and f.points.shape[1] == 4
-        assert f.boxes.shape == (len(counts), 7)
-        inside = np.asarray(points_in_boxes_mask(f.points, f.boxes)).sum(axis=0)
-        assert inside.tolist() == counts, frame_id
+def test_every_labelled_box_holds_exactly_the_published_points(sample, full_scan):
+    for ds, facts in ((sample, POINTS_IN_BOXES), (full_scan, POINTS_IN_BOXES_FULL_SCAN)):
+        for frame_id, counts in facts.items():
+            f = ds.read_frame(frame_id)
+            assert f.points.dtype == np.float32 and f.points.shape[1] == 4
+            assert f.boxes.shape == (len(counts), 7)
+            inside = np.asarray(points_in_boxes_mask(f.points, f.boxes)).sum(axis=0)
+            assert inside.tolist() == counts, frame_id
 
 
-def test_fov_crop_keeps_exactly_the_official_reduced_points(sample, kitti_samples):
-    for i, frame_id in enumerate(sample.frame_ids):
-        cropped = sample[i].points
-        reduced = kitti_samples / "training/velodyne_reduced" / f"{frame_id}.bin"
-        if reduced.exists():
-            np.testing.assert_array_equal(cropped, read_velodyne(reduced))
-        else:
-            assert len(cropped) == FOV_POINTS[frame_id]
+def test_fov_crop_keeps_exactly_the_official_reduced_points(sample, full_scan, kitti_samples):
+    for i, frame_id in enumerate(full_scan.frame_ids):
+        cropped = full_scan[i].points
+        assert len(full_scan.read_frame(frame_id).points) > 5 * len(cropped)  # a 360-degree scan
+        assert len(cropped) == FOV_POINTS[frame_id]
+        np.testing.assert_array_equal(cropped, read_velodyne(kitti_samples / "training/velodyne_reduced"
+                                                             / f"{frame_id}.bin"))
+    for i, frame_id in enumerate(sample.frame_ids):  # a crop already cropped stays as it is
+        np.testing.assert_array_equal(sample[i].points, sample.read_frame(frame_id).points)
 
 
 def test_frame_contents_of_000010(sample, kitti_samples):
@@ -92,7 +106,7 @@ def test_difficulty_thresholds(h, occ, trunc, level):
 
 
 def test_training_view_filters_classes_and_labels(kitti_samples):
-    ds = KittiDataset(kitti_samples, split="sample", classes=("Car", "Cyclist"))
+    ds = KittiDataset(kitti_samples, split="sample", classes=("Car", "Cyclist"), velodyne="velodyne_reduced")
     f = ds[ds.frame_ids.index("000001")]  # Truck, Car, Cyclist
     assert list(f.names) == ["Car", "Cyclist"]
     assert f.annotations["label"].tolist() == [0, 1]
@@ -103,9 +117,10 @@ def test_training_view_filters_classes_and_labels(kitti_samples):
 
 def test_point_cloud_range_crop(kitti_samples):
     pcr = (0.0, -10.0, -3.0, 30.0, 10.0, 1.0)
-    ds = KittiDataset(kitti_samples, split="sample", point_cloud_range=pcr, fov_only=False)
-    full = KittiDataset(kitti_samples, split="sample", fov_only=False)
-    f, g = ds[10], full[10]
+    ds = KittiDataset(kitti_samples, split="full_scan", point_cloud_range=pcr, fov_only=False)
+    full = KittiDataset(kitti_samples, split="full_scan", fov_only=False)
+    f, g = ds[1], full[1]
+    assert g.frame_id == "000008" and np.any(g.points[:, 0] < 0)  # the whole scan, behind the car too
     p = g.points
     keep = ((p[:, 0] >= 0) & (p[:, 0] < 30) & (p[:, 1] >= -10) & (p[:, 1] < 10)
             & (p[:, 2] >= -3) & (p[:, 2] < 1))
@@ -117,20 +132,22 @@ def test_point_cloud_range_crop(kitti_samples):
 
 
 def test_reduced_only_frames_via_velodyne_reduced(kitti_samples):
-    ds = KittiDataset(kitti_samples, split="reduced_only", velodyne="velodyne_reduced", classes=ALL)
+    ds = KittiDataset(kitti_samples, split="sample", velodyne="velodyne_reduced", classes=ALL)
     f = ds.read_frame("000134")
     counts = np.asarray(points_in_boxes_mask(f.points, f.boxes)).sum(axis=0)
     assert counts.tolist() == [570, 160, 81, 92, 36, 31, 40, 48, 46, 155, 54, 91, 64, 11, 3]
     with pytest.raises(FileNotFoundError, match="velodyne/000134.bin"):
-        KittiDataset(kitti_samples, split="reduced_only").read_frame("000134")
+        KittiDataset(kitti_samples, split="sample").read_frame("000134")
 
 
 def _copy_frame(kitti_samples, tmp_path, frame_id="000003"):
+    """A one-frame KITTI root; the frame's FOV crop stands in as its velodyne scan."""
     root = tmp_path / "kitti"
     for sub in ("velodyne", "label_2", "calib"):
         (root / "training" / sub).mkdir(parents=True)
-        ext = ".bin" if sub == "velodyne" else ".txt"
-        shutil.copy(kitti_samples / "training" / sub / f"{frame_id}{ext}", root / "training" / sub)
+    shutil.copy(kitti_samples / "training/velodyne_reduced" / f"{frame_id}.bin", root / "training/velodyne")
+    for sub in ("label_2", "calib"):
+        shutil.copy(kitti_samples / "training" / sub / f"{frame_id}.txt", root / "training" / sub)
     (root / "ImageSets").mkdir()
     (root / "ImageSets" / "train.txt").write_text(frame_id + "\n")
     return root
@@ -165,7 +182,7 @@ def test_corrupt_files_name_file_and_line(kitti_samples, tmp_path):
     bin_path.write_bytes(bin_path.read_bytes()[:-6])
     with pytest.raises(ValueError, match=r"000003\.bin.*multiple of 16 bytes"):
         ds.read_frame("000003")
-    shutil.copy(kitti_samples / "training/velodyne/000003.bin", bin_path)
+    shutil.copy(kitti_samples / "training/velodyne_reduced/000003.bin", bin_path)
 
     label = root / "training/label_2/000003.txt"
     lines = label.read_text().splitlines()
@@ -200,7 +217,7 @@ def test_road_plane(kitti_samples, tmp_path):
 def test_argument_errors(kitti_samples, tmp_path):
     with pytest.raises(ValueError, match="root"):
         KittiDataset(tmp_path / "nowhere")
-    with pytest.raises(ValueError, match=r"split: .*available: reduced_only, sample, test, velodyne_only"):
+    with pytest.raises(ValueError, match=r"split: .*available: full_scan, labelled, sample"):
         KittiDataset(kitti_samples, split="train")
     with pytest.raises(ValueError, match="classes"):
         KittiDataset(kitti_samples, split="sample", classes=("Car", "DontCare"))

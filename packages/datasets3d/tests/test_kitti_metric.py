@@ -626,10 +626,10 @@ def test_evaluate_files_matches_in_memory(tmp_path):
 
 
 def test_evaluate_real_kitti_labels(kitti_samples):
-    # the 17 real label files scored against themselves (DontCare dropped, random scores): every
+    # the 19 real label files scored against themselves (DontCare dropped, random scores): every
     # detection is perfect, the oracle agrees, and the numbers are those a small set allows
     from apro3d.datasets3d.kitti.labels import read_label_file
-    ids = read_frame_ids(kitti_samples / "ImageSets" / "sample.txt")
+    ids = read_frame_ids(kitti_samples / "ImageSets" / "labelled.txt")
     gts = [read_label_file(kitti_samples / "training" / "label_2" / f"{i}.txt") for i in ids]
     rng = np.random.default_rng(0)
     dts = []

@@ -92,7 +92,7 @@ def _iou2d(a, b):
 
 def _real_frames(kitti_samples):
     shapes = json.loads((kitti_samples / "image_shapes.json").read_text())
-    for fid in read_frame_ids(kitti_samples / "ImageSets" / "sample.txt"):
+    for fid in read_frame_ids(kitti_samples / "ImageSets" / "labelled.txt"):
         gt = read_label_file(kitti_samples / "training" / "label_2" / f"{fid}.txt")
         calib = Calibration.from_file(kitti_samples / "training" / "calib" / f"{fid}.txt")
         w, h = shapes[f"training/{fid}"]["width_height"]
