@@ -1,9 +1,9 @@
 """datasets3d throughput: synthetic frames generated, KITTI frames loaded, KITTI evaluation time.
 
-    python benchmarks/datasets3d.py [--frames 40] [--eval-frames 500 3769]
+    python benchmarks/datasets3d.py [--frames 40] [--eval-frames 500 3769] [--data DIR]
 
-Prints one table. KITTI loading runs on the shared real samples when they are found
-(APRO3D_SHARED_DATA or ../shared/data), and on the synthetic set generated here either way.
+Prints one table. KITTI loading runs on the real frames of the test data (``--data``, default
+tests/data: the 13 FOV-cropped frames of ImageSets/sample.txt) and on the synthetic set generated here.
 """
 
 from __future__ import annotations
@@ -20,11 +20,16 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _shared_kitti() -> Path | None:
-    for base in (os.environ.get("APRO3D_SHARED_DATA"), REPO.parent / "shared" / "data", "/work/shared/data"):
-        if base and (Path(base) / "kitti_samples" / "ImageSets" / "sample.txt").is_file():
-            return Path(base) / "kitti_samples"
-    return None
+DATA = REPO / "tests" / "data"  # the repository's test data (tests/data/README.md)
+
+
+def _data_dir(value: str) -> Path:
+    """--data: a folder laid out like tests/data (kitti_samples/ImageSets/sample.txt ...)."""
+    path = Path(value)
+    if not (path / "kitti_samples" / "ImageSets" / "sample.txt").is_file():
+        raise argparse.ArgumentTypeError(f"expected a folder with kitti_samples/ImageSets/sample.txt "
+                                         f"(like tests/data), got {path}")
+    return path
 
 
 def bench_synthetic(out: Path, frames: int) -> tuple[list, Path]:
@@ -39,7 +44,7 @@ def bench_synthetic(out: Path, frames: int) -> tuple[list, Path]:
     return rows, out
 
 
-def bench_loading(name: str, root: Path, split: str, repeats: int) -> list:
+def bench_loading(name: str, root: Path, split: str, repeats: int, velodyne: str = "velodyne") -> list:
     from apro3d.datasets3d.augment import (
         Compose,
         GTSampler,
@@ -51,7 +56,7 @@ def bench_loading(name: str, root: Path, split: str, repeats: int) -> list:
     from apro3d.datasets3d.batching import TorchFrameDataset
     from apro3d.datasets3d.kitti import KittiDataset
 
-    ds = KittiDataset(root, split=split)
+    ds = KittiDataset(root, split=split, velodyne=velodyne)
     for i in range(len(ds)):  # warm the file cache and compile outside the timing
         ds[i]
     rows = []
@@ -144,17 +149,17 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=40, help="synthetic frames to generate (default 40)")
     p.add_argument("--eval-frames", type=int, nargs="+", default=[500, 3769])
+    p.add_argument("--data", type=_data_dir, default=DATA, help="test data folder (default: tests/data)")
     args = p.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         syn_rows, syn_root = bench_synthetic(tmp / "synthetic", args.frames)
         rows += syn_rows
-        shared = _shared_kitti()
-        if shared is not None:
-            rows += bench_loading("real KITTI samples (17)", shared, "sample", repeats=3)
-        else:
-            rows.append(("real KITTI samples", "-", "-", "-", "shared data not found"))
+        kitti = args.data / "kitti_samples"
+        n_real = len((kitti / "ImageSets" / "sample.txt").read_text().split())
+        rows += bench_loading(f"real KITTI samples ({n_real}, velodyne_reduced)", kitti, "sample", repeats=3,
+                              velodyne="velodyne_reduced")
         rows += bench_loading(f"synthetic KITTI ({args.frames})", syn_root, "trainval", repeats=1)
         rows += bench_evaluation(tmp, args.eval_frames)
     header = ("what", "size", "time", "rate", "note")

@@ -15,13 +15,14 @@ Inputs: KITTI training frame 000008, official FOV crop (velodyne_reduced/), with
 (16 ch) max-pooled and its ``point_parts`` (4 ch) avg-pooled into 12^3 grids for the first 100 and 128 of
 the RPN's training-mode proposals (the head's ROI counts at test and training time).
 
-    python benchmarks/parta2.py [--repeats 5] [--threads N] [--data ../shared/data]
+    python benchmarks/parta2.py [--repeats 5] [--threads N] [--data DIR]
+
+``--data`` is the test data folder (default: tests/data of this checkout).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 import warnings
@@ -30,14 +31,15 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _default_data() -> Path:
-    env = os.environ.get("APRO3D_SHARED_DATA")
-    if env:
-        return Path(env)
-    for c in (REPO.parent / "shared" / "data", Path("/work/shared/data")):
-        if c.is_dir():
-            return c
-    return REPO.parent / "shared" / "data"
+DATA = REPO / "tests" / "data"  # the repository's test data (tests/data/README.md)
+
+
+def _data_dir(value: str) -> Path:
+    """--data: a folder laid out like tests/data (kitti_samples/training/...)."""
+    path = Path(value)
+    if not (path / "kitti_samples" / "training").is_dir():
+        raise argparse.ArgumentTypeError(f"expected a folder with kitti_samples/training (like tests/data), got {path}")
+    return path
 
 
 def _load_points(name: str, data: Path):
@@ -162,7 +164,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=None, help="torch and numba threads (default: all)")
-    p.add_argument("--data", type=Path, default=_default_data())
+    p.add_argument("--data", type=_data_dir, default=DATA,
+                   help="test data folder (default: tests/data)")
     args = p.parse_args()
     warnings.simplefilter("ignore")
     import numba

@@ -1,6 +1,6 @@
 """Benchmark of apro3d.box_ops.point_ops on a real KITTI frame at PointRCNN's sizes.
 
-    .venv/bin/python benchmarks/point_ops.py [--runs 5] [--frame 000008] [--batch 1]
+    .venv/bin/python benchmarks/point_ops.py [--runs 5] [--frame 000008] [--batch 1] [--data DIR]
 
 Points: the frame's official FOV crop (``velodyne_reduced``, float32 x, y, z) sampled to 16384
 points as PointRCNN's data pipeline does (without replacement when the crop has enough points).
@@ -19,7 +19,6 @@ mismatch aborts.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -34,17 +33,21 @@ REPO = Path(__file__).resolve().parents[1]
 CHUNK = 1024  # centres per cdist chunk in the baselines (keeps the distance matrix ~64 MB)
 
 
-def shared_data() -> Path:
-    if "APRO3D_SHARED_DATA" in os.environ:
-        return Path(os.environ["APRO3D_SHARED_DATA"])
-    for candidate in (REPO.parent / "shared" / "data", Path("/work/shared/data")):
-        if candidate.is_dir():
-            return candidate
-    raise SystemExit("shared test data not found (set APRO3D_SHARED_DATA)")
+DATA = REPO / "tests" / "data"  # the repository's test data (tests/data/README.md)
 
 
-def load_points(frame: str, n: int, seed: int) -> np.ndarray:
-    path = shared_data() / "kitti_samples" / "training" / "velodyne_reduced" / f"{frame}.bin"
+def _data_dir(value: str) -> Path:
+    """--data: a folder laid out like tests/data (kitti_samples/training/...)."""
+    path = Path(value)
+    if not (path / "kitti_samples" / "training").is_dir():
+        raise argparse.ArgumentTypeError(f"expected a folder with kitti_samples/training (like tests/data), got {path}")
+    return path
+
+
+def load_points(data: Path, frame: str, n: int, seed: int) -> np.ndarray:
+    path = data / "kitti_samples" / "training" / "velodyne_reduced" / f"{frame}.bin"
+    if not path.is_file():
+        raise SystemExit(f"--frame: no FOV crop {path} (see --data)")
     pts = np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3]
     rng = np.random.default_rng(seed)
     return np.ascontiguousarray(pts[rng.choice(len(pts), n, replace=len(pts) < n)])
@@ -126,12 +129,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--frame", default="000008")
+    parser.add_argument("--data", type=_data_dir, default=DATA, help="test data folder (default: tests/data)")
     parser.add_argument("--batch", type=int, default=1, help="frames per call (copies of the frame, resampled)")
     parser.add_argument("--rois", type=int, default=128, help="ROIs per call in the refinement-head rows")
     args = parser.parse_args()
     if args.runs < 1 or args.batch < 1 or args.rois < 1:
         raise SystemExit("--runs, --batch and --rois must be positive")
-    xyz = np.stack([load_points(args.frame, 16384, seed) for seed in range(args.batch)])
+    xyz = np.stack([load_points(args.data, args.frame, 16384, seed) for seed in range(args.batch)])
     xyz_t = torch.from_numpy(xyz)
     rng = np.random.default_rng(0)
     slow_runs = max(1, min(3, args.runs))
@@ -190,7 +194,7 @@ def main() -> None:
 
     # PointRCNN's refinement head: set abstraction inside each ROI (512 points per ROI, 128
     # centres, r 0.2, K 16), many small frames at once
-    rois = np.stack([load_points(args.frame, 16384, seed)[:512] for seed in range(100, 100 + args.rois)])
+    rois = np.stack([load_points(args.data, args.frame, 16384, seed)[:512] for seed in range(100, 100 + args.rois)])
     rois = rois - rois.mean(axis=1, keepdims=True)  # a canonical frame per ROI
     rois *= np.float32(0.25)  # ~car-sized clouds
     roi_picks = farthest_point_sample(rois, 128)

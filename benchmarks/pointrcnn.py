@@ -11,7 +11,9 @@ MLP + max-pool); the four feature-propagation levels (three-NN + interpolation +
 (FC layers + box decoding); proposal NMS (9000 -> 100 at 0.85); RoI point pooling (512 points per
 proposal); the refinement network (xyz up-layer, 3 SA layers, cls / reg FC, box decoding).
 
-    python benchmarks/pointrcnn.py [--repeats 5] [--data ../shared/data]
+    python benchmarks/pointrcnn.py [--repeats 5] [--data DIR]
+
+``--data`` is the test data folder (default: tests/data of this checkout).
 """
 
 from __future__ import annotations
@@ -28,14 +30,15 @@ STAGES = ("sampling", "SA 1 (4096)", "SA 2 (1024)", "SA 3 (256)", "SA 4 (64)", "
           "NMS", "RoI pooling", "refinement head", "total (sum)")
 
 
-def _default_data() -> Path:
-    env = os.environ.get("APRO3D_SHARED_DATA")
-    if env:
-        return Path(env)
-    for c in (REPO.parent / "shared" / "data", Path("/work/shared/data")):
-        if c.is_dir():
-            return c
-    return REPO.parent / "shared" / "data"
+DATA = REPO / "tests" / "data"  # the repository's test data (tests/data/README.md)
+
+
+def _data_dir(value: str) -> Path:
+    """--data: a folder laid out like tests/data (kitti_samples/training/...)."""
+    path = Path(value)
+    if not (path / "kitti_samples" / "training").is_dir():
+        raise argparse.ArgumentTypeError(f"expected a folder with kitti_samples/training (like tests/data), got {path}")
+    return path
 
 
 def _model():
@@ -111,7 +114,8 @@ def run_once(det, points) -> tuple[dict[str, float], int]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--data", type=Path, default=_default_data())
+    ap.add_argument("--data", type=_data_dir, default=DATA,
+                    help="test data folder (default: tests/data)")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     import numba

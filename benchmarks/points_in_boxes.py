@@ -1,8 +1,8 @@
 """Benchmark of apro3d.box_ops.points_in_boxes / points_in_boxes_mask on real KITTI scans.
 
-    .venv/bin/python benchmarks/points_in_boxes.py [--runs 7] [--frame 000008]
+    .venv/bin/python benchmarks/points_in_boxes.py [--runs 7] [--frame 000008] [--data DIR]
 
-Points: a full KITTI velodyne scan from the shared test data (float32 x, y, z, reflectance,
+Points: a full KITTI velodyne scan from the test data (tests/data) (float32 x, y, z, reflectance,
 ~120k points). Boxes: the frame's labelled objects in the LiDAR frame (via ``camera_to_lidar``)
 and M proposals drawn around them (centre sigma 0.6 m, sizes ±15 %, heading sigma 0.3 rad,
 10 % uniform background boxes in the KITTI range), M = 100 and 512. Each entry is the median
@@ -15,7 +15,6 @@ before timing; a mismatch aborts.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -28,13 +27,15 @@ from apro3d.box_ops import camera_to_lidar, points_in_boxes, points_in_boxes_mas
 REPO = Path(__file__).resolve().parents[1]
 
 
-def shared_data() -> Path:
-    if "APRO3D_SHARED_DATA" in os.environ:
-        return Path(os.environ["APRO3D_SHARED_DATA"])
-    for candidate in (REPO.parent / "shared" / "data", Path("/work/shared/data")):
-        if candidate.is_dir():
-            return candidate
-    raise SystemExit("shared test data not found (set APRO3D_SHARED_DATA)")
+DATA = REPO / "tests" / "data"  # the repository's test data (tests/data/README.md)
+
+
+def _data_dir(value: str) -> Path:
+    """--data: a folder laid out like tests/data (kitti_samples/training/...)."""
+    path = Path(value)
+    if not (path / "kitti_samples" / "training").is_dir():
+        raise argparse.ArgumentTypeError(f"expected a folder with kitti_samples/training (like tests/data), got {path}")
+    return path
 
 
 def load_frame(root: Path, frame: str) -> tuple[np.ndarray, np.ndarray]:
@@ -90,11 +91,14 @@ def numpy_first(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=7)
-    parser.add_argument("--frame", default="000008")
+    parser.add_argument("--frame", default="000008", help="a frame with a full scan (tests/data: 000006, 000008)")
+    parser.add_argument("--data", type=_data_dir, default=DATA, help="test data folder (default: tests/data)")
     args = parser.parse_args()
     if args.runs < 1:
         raise SystemExit("--runs must be positive")
-    root = shared_data() / "kitti_samples" / "training"
+    root = args.data / "kitti_samples" / "training"
+    if not (root / "velodyne" / f"{args.frame}.bin").is_file():
+        raise SystemExit(f"--frame: no full scan {root / 'velodyne' / (args.frame + '.bin')} (see --data)")
     points, gt = load_frame(root, args.frame)
     rng = np.random.default_rng(0)
     rows = []

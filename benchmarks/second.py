@@ -9,7 +9,9 @@ official FOV crop (velodyne_reduced/), with the KITTI preset; a synthetic frame 
 with the SYNTHETIC preset. Each (input, threads) setting runs in its own subprocess so that its peak
 RSS (resource.getrusage ru_maxrss; tracemalloc does not see torch's allocations) is its own.
 
-    python benchmarks/second.py [--repeats 5] [--data ../shared/data]
+    python benchmarks/second.py [--repeats 5] [--data DIR]
+
+``--data`` is the test data folder (default: tests/data of this checkout).
 """
 
 from __future__ import annotations
@@ -28,14 +30,15 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _default_data() -> Path:
-    env = os.environ.get("APRO3D_SHARED_DATA")
-    if env:
-        return Path(env)
-    for c in (REPO.parent / "shared" / "data", Path("/work/shared/data")):
-        if c.is_dir():
-            return c
-    return REPO.parent / "shared" / "data"
+DATA = REPO / "tests" / "data"  # the repository's test data (tests/data/README.md)
+
+
+def _data_dir(value: str) -> Path:
+    """--data: a folder laid out like tests/data (kitti_samples/training/...)."""
+    path = Path(value)
+    if not (path / "kitti_samples" / "training").is_dir():
+        raise argparse.ArgumentTypeError(f"expected a folder with kitti_samples/training (like tests/data), got {path}")
+    return path
 
 
 def _load_points(name: str, data: Path):
@@ -101,7 +104,8 @@ def worker(name: str, threads: int, repeats: int, data: Path) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--data", type=Path, default=_default_data())
+    ap.add_argument("--data", type=_data_dir, default=DATA,
+                    help="test data folder (default: tests/data)")
     ap.add_argument("--worker", nargs=2, metavar=("INPUT", "THREADS"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:

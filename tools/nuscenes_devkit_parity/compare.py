@@ -2,8 +2,9 @@ import json
 import math
 import os
 import sys
+import tempfile
 
-OUT = os.environ.get("PARITY_DIR", "/tmp/nuscenes_parity")
+OUT = os.environ.get("PARITY_DIR", os.path.join(tempfile.gettempdir(), "nuscenes_parity"))
 seed = sys.argv[1]
 a = json.load(open(f"{OUT}/devkit{seed}.json"))
 b = json.load(open(f"{OUT}/ours{seed}.json"))

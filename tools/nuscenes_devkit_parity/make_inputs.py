@@ -1,10 +1,11 @@
 import json
 import os
 import sys
+import tempfile
 
 import numpy as np
 
-OUT = os.environ.get("PARITY_DIR", "/tmp/nuscenes_parity")
+OUT = os.environ.get("PARITY_DIR", os.path.join(tempfile.gettempdir(), "nuscenes_parity"))
 os.makedirs(OUT, exist_ok=True)
 seed = int(sys.argv[1])
 g = np.random.default_rng(seed)

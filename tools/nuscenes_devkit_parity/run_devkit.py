@@ -1,6 +1,7 @@
 import json
 import os
 import sys
+import tempfile
 
 import numpy as np
 from nuscenes.eval.common.data_classes import EvalBoxes
@@ -10,7 +11,7 @@ from nuscenes.eval.detection.config import config_factory
 from nuscenes.eval.detection.constants import TP_METRICS
 from nuscenes.eval.detection.data_classes import DetectionBox, DetectionMetricDataList, DetectionMetrics
 
-OUT = os.environ.get("PARITY_DIR", "/tmp/nuscenes_parity")
+OUT = os.environ.get("PARITY_DIR", os.path.join(tempfile.gettempdir(), "nuscenes_parity"))
 seed = sys.argv[1]
 cfg = config_factory("detection_cvpr_2019")
 gt = EvalBoxes.deserialize(json.load(open(f"{OUT}/gt{seed}.json")), DetectionBox)
