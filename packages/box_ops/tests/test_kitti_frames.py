@@ -62,8 +62,8 @@ FACTS = {
               "Car:11, Car:3",
     "007347": "Car:84, Car:27, Cyclist:20, Pedestrian:4, Pedestrian:12",
 }
-# the same counted on velodyne_reduced where a box reaches past the image edge; for every other frame
-# of ImageSets/sample.txt each box lies wholly in the image and the counts are those of FACTS
+# counted on velodyne_reduced where some of a box's points lie outside the image (the crop drops them);
+# on every other frame of ImageSets/sample.txt the velodyne_reduced counts are those of FACTS
 REDUCED_FACTS = {
     "000008": "Car:1325, Car:1900, Car:881, Car:659, Car:55, Car:162",
     "000010": "Car:304, Car:1013, Pedestrian:23, Car:340, Car:48, Car:242, Car:50, Car:33, Car:20",
