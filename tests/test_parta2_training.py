@@ -113,7 +113,8 @@ def trained():
     torch.manual_seed(0)
     points, gt = _frames()
     head = PartA2FCHeadConfig(pool_size=4, num_features=32, shared_fc=(64, 64, 64), cls_fc=(64,), reg_fc=(64,),
-                              dropout=0.0, targets=dataclasses.replace(PARTA2_TARGETS, rois_per_frame=32))
+                              dropout=0.0, targets=dataclasses.replace(PARTA2_TARGETS, rois_per_frame=32,
+                                                                       add_gt_to_candidates=True))
     det = _build("parta2", head)
     first, rough = _train(det, det.parameters(), points, gt, ROUGH_STEPS, 3e-3)
     rough_rpn = {k: v.clone() for k, v in det.rpn.state_dict().items()}
@@ -141,7 +142,8 @@ def test_rfe_refines_parta2_proposals(trained):
     rfe = RoiFeatureEncoderConfig(
         sources=(PoolSource("up_x4", 64, 16), PoolSource("up_x3", 64, 32), PoolSource("up_x1", 16, 128)),
         attention_dim=32, hidden_dim=64, repetitions=1, shared_fc=(64, 64), cls_fc=(64,), reg_fc=(64,),
-        dropout=0.0, max_drop_path=0.0, targets=RoiTargetConfig(rois_per_frame=32), auxiliary=None)
+        dropout=0.0, max_drop_path=0.0, auxiliary=None,
+        targets=RoiTargetConfig(rois_per_frame=32, bg_iou=0.25, add_gt_to_candidates=True))
     det = _build("parta2_rfe", rfe)
     # the RPN after a short joint run (rough proposals), frozen: eval mode, no gradient; its output in
     # eval mode is deterministic, so it is computed once

@@ -177,7 +177,8 @@ def test_pointrcnn_rpn_plus_rfe_refines_its_proposals():
     rfe = RoiFeatureEncoder(RoiFeatureEncoderConfig(
         sources=(PoolSource("point_features", 128, 64),), attention_dim=32, hidden_dim=64, repetitions=1,
         shared_fc=(64, 64), cls_fc=(64,), reg_fc=(64,), dropout=0.0, max_drop_path=0.0,
-        targets=RoiTargetConfig(rois_per_frame=16), auxiliary=None))
+        targets=RoiTargetConfig(rois_per_frame=16, bg_iou=0.25, add_gt_to_candidates=True),
+        auxiliary=None))
     det = TwoStageDetector(_rpn(), rfe)
     losses = _train(det, points, gt, 120, rpn_lr=0.01, refiner_lr=0.003)
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:3])

@@ -53,7 +53,7 @@ def _refiner(channels=4):
         shared_fc=(16,),
         cls_fc=(16,),
         reg_fc=(16,),
-        targets=RoiTargetConfig(rois_per_frame=8),
+        targets=RoiTargetConfig(rois_per_frame=8, bg_iou=0.25, add_gt_to_candidates=True),
         auxiliary=None,
     )
     return RoiFeatureEncoder(cfg)

@@ -92,7 +92,7 @@ def _detector():
         reg_fc=(64,),
         dropout=0.0,
         max_drop_path=0.0,
-        targets=RoiTargetConfig(rois_per_frame=32),
+        targets=RoiTargetConfig(rois_per_frame=32, bg_iou=0.25, add_gt_to_candidates=True),
     )
     det = TwoStageDetector(SECONDRPN(cfg), RoiFeatureEncoder(rfe_cfg))
     for m in det.modules():

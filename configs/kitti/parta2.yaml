@@ -111,7 +111,7 @@ model:
       cls_fg_iou: 0.75
       cls_bg_iou: 0.25
       reg_fg_iou: 0.65
-      add_gt_to_candidates: true
+      add_gt_to_candidates: false
       cls_score_type: roi_iou
     loss:
       cls_weight: 1.0

@@ -119,13 +119,13 @@ model:
       rois_per_frame: 128
       fg_ratio: 0.5
       fg_iou: 0.55
-      bg_iou: 0.25
+      bg_iou: 0.55
       bg_iou_lo: 0.1
       hard_bg_ratio: 0.8
       cls_fg_iou: 0.75
       cls_bg_iou: 0.25
       reg_fg_iou: 0.55
-      add_gt_to_candidates: true
+      add_gt_to_candidates: false
       cls_score_type: roi_iou
     loss:
       cls_weight: 1.0

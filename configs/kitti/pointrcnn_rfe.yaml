@@ -90,8 +90,8 @@ model:
     cls_fc: [256, 256]
     reg_fc: [256, 256]
     dropout: 0.3
-    targets: {rois_per_frame: 128, fg_ratio: 0.5, fg_iou: 0.55, bg_iou: 0.25, bg_iou_lo: 0.1, hard_bg_ratio: 0.8,
-      cls_fg_iou: 0.75, cls_bg_iou: 0.25, reg_fg_iou: 0.55, add_gt_to_candidates: true, cls_score_type: roi_iou}
+    targets: {rois_per_frame: 128, fg_ratio: 0.5, fg_iou: 0.55, bg_iou: 0.55, bg_iou_lo: 0.1, hard_bg_ratio: 0.8,
+      cls_fg_iou: 0.75, cls_bg_iou: 0.25, reg_fg_iou: 0.55, add_gt_to_candidates: false, cls_score_type: roi_iou}
     loss:
       cls_weight: 1.0
       reg_weight: 1.0

@@ -154,16 +154,16 @@ model:
     reg_fc: [256, 256]
     dropout: 0.3
     targets:
-      rois_per_frame: 128
+      rois_per_frame: 300
       fg_ratio: 0.5
       fg_iou: 0.55
-      bg_iou: 0.25
+      bg_iou: 0.55
       bg_iou_lo: 0.1
       hard_bg_ratio: 0.8
       cls_fg_iou: 0.75
       cls_bg_iou: 0.25
       reg_fg_iou: 0.55
-      add_gt_to_candidates: true
+      add_gt_to_candidates: false
     loss:
       cls_weight: 1.0
       reg_weight: 1.0
@@ -184,6 +184,11 @@ model:
       focal_alpha: 0.25
       focal_gamma: 2.0
       smooth_l1_beta: 0.1111111111111111
+  refined_post_processing:  # swh_nuscenes.yaml POST_PROCESSING: the final detections
+    score_threshold: 0.1
+    nms_iou: 0.2
+    max_before_nms: 4096
+    max_detections: 500
 train:
   epochs: 20
   batch_size: 32

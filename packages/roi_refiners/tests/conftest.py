@@ -25,7 +25,7 @@ def small_config(**kw) -> RoiFeatureEncoderConfig:
         shared_fc=(24, 24),
         cls_fc=(20,),
         reg_fc=(20,),
-        targets=RoiTargetConfig(rois_per_frame=16),
+        targets=RoiTargetConfig(rois_per_frame=16, bg_iou=0.25, add_gt_to_candidates=True),
         auxiliary=AuxiliaryPointHeadConfig(sources=(("x_conv3", 8), ("x_conv4", 8)), unified_dim=8, hidden=8),
     )
     base.update(kw)

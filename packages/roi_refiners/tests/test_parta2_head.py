@@ -236,8 +236,9 @@ def test_cuda_pooling_matches_cpu():
 
 
 def small_head_config(**kw) -> PartA2FCHeadConfig:
+    targets = dataclasses.replace(PARTA2_TARGETS, rois_per_frame=16, add_gt_to_candidates=True)
     base = dict(rpn_channels=8, pool_size=3, num_features=16, max_points_per_voxel=16, shared_fc=(32, 32),
-                cls_fc=(16,), reg_fc=(16,), targets=dataclasses.replace(PARTA2_TARGETS, rois_per_frame=16))
+                cls_fc=(16,), reg_fc=(16,), targets=targets)
     base.update(kw)
     return PartA2FCHeadConfig(**base)
 

@@ -37,11 +37,13 @@ FG = [0.0, 0.0, 1.0, 1.0, 1.0]  # IoU 1, 1, 0.6, 0.6, 0.6
 HARD = [2.667] * 9  # IoU 0.2
 GAP = [1.714] * 4  # IoU 0.4: neither fg nor bg
 EASY = [10.0] * 5  # IoU 0
+# the non-official options (issue 5's reading): hard background below 0.25 only, GT boxes as candidates
+GAP_AND_GT = dict(bg_iou=0.25, add_gt_to_candidates=True)
 
 
 def test_sampling_counts_and_thresholds():
     torch.manual_seed(0)
-    cfg = RoiTargetConfig(rois_per_frame=16)
+    cfg = RoiTargetConfig(rois_per_frame=16, **GAP_AND_GT)
     t = RoiTargetSampler(cfg).sample(*frame(FG + HARD + GAP + EASY))
     iou = t.iou[0]
     assert t.valid.all() and t.rois.shape == (1, 16, 7)
@@ -59,15 +61,47 @@ def test_sampling_counts_and_thresholds():
     assert torch.equal(t.gt_boxes[0], torch.tensor([CAR]).expand(16, 7))
 
 
-def test_openpcdet_hard_background_range():
-    """bg_iou = 0.55 reproduces OpenPCDet's sampler: the gap ROIs become hard background."""
+def test_default_is_the_official_sampler():
+    """The official subsample_rois with swh_kitti.yaml's numbers, counted by hand: foreground IoU >=
+    min(REG_FG_THRESH 0.55, CLS_FG_THRESH 0.75); hard background the whole band [CLS_BG_THRESH_LO 0.1,
+    REG_FG_THRESH 0.55), here IoU 0.2 and 0.4 alike; the GT box is not a candidate."""
+    cfg = RoiTargetConfig()
+    assert (cfg.fg_iou, cfg.bg_iou, cfg.bg_iou_lo, cfg.reg_fg_iou, cfg.add_gt_to_candidates) == \
+        (0.55, 0.55, 0.1, 0.55, False)
     torch.manual_seed(0)
-    t = RoiTargetSampler(RoiTargetConfig(rois_per_frame=16, bg_iou=0.55)).sample(*frame(FG + GAP + EASY))
+    t = RoiTargetSampler(RoiTargetConfig(rois_per_frame=16)).sample(*frame(FG + HARD + GAP + EASY))
     iou = t.iou[0]
-    assert int((iou >= 0.55).sum()) == 6
-    # hard quota min(int(10 * 0.8), 4 hard candidates) = 4, all of them 0.4-IoU ROIs; 6 easy
-    assert int(((iou >= 0.25) & (iou < 0.55)).sum()) == 4
-    assert int((iou < 0.1).sum()) == 6
+    assert t.valid.all()
+    assert int((iou >= 0.55).sum()) == 5  # the 5 proposals; no added GT box
+    assert float(t.scores[0].max()) < 1.0  # an added GT box would carry score 1
+    # background quota 16 - 5 = 11: hard min(int(11 * 0.8), 13) = 8, easy 3
+    hard = (iou >= 0.1) & (iou < 0.55)
+    assert int(hard.sum()) == 8 and int((iou < 0.1).sum()) == 3
+
+
+def test_hard_background_is_drawn_from_the_whole_band():
+    """Over many draws the hard background holds the 0.2- and 0.4-IoU candidates in the proportion
+    of their counts (9 : 4), as uniform draws from [0.1, 0.55) give."""
+    torch.manual_seed(0)
+    sampler = RoiTargetSampler(RoiTargetConfig(rois_per_frame=64))
+    n_low = n_high = 0
+    for _ in range(50):
+        iou = sampler.sample(*frame(FG + HARD + GAP + EASY)).iou[0]
+        n_low += int(((iou >= 0.1) & (iou < 0.25)).sum())
+        n_high += int(((iou >= 0.25) & (iou < 0.55)).sum())
+    # hard quota min(int(59 * 0.8), 13 candidates) = 13 per draw, with replacement; expected share of
+    # the 0.4 ROIs 4 / 13 = 0.31 (sd 0.018 over 650 draws); the old [0.1, 0.25) band gives 0
+    assert n_low + n_high == 50 * 13
+    assert abs(n_high / (n_low + n_high) - 4 / 13) < 0.06
+
+
+def test_gap_option_never_samples_between_bg_and_fg():
+    """bg_iou = 0.25 (an option): the 0.4-IoU candidates are neither background nor foreground."""
+    torch.manual_seed(0)
+    t = RoiTargetSampler(RoiTargetConfig(rois_per_frame=16, bg_iou=0.25)).sample(*frame(FG + GAP + EASY))
+    iou = t.iou[0]
+    assert int((iou >= 0.55).sum()) == 5
+    assert int(((iou >= 0.25) & (iou < 0.55)).sum()) == 0 and int((iou < 0.1).sum()) == 11
 
 
 def test_fg_quota_caps_foreground():
@@ -100,11 +134,14 @@ def test_no_background_draws_foreground_with_replacement():
 
 def test_gt_only_frame_and_empty_frame():
     boxes, labels, valid, scores, gt = frame([0.0])
-    valid[:] = False  # no valid proposal: the GT box alone is the candidate
-    t = RoiTargetSampler(RoiTargetConfig(rois_per_frame=5)).sample(boxes, labels, valid, scores, gt)
+    valid[:] = False  # no valid proposal: with the option, the GT box alone is the candidate
+    with_gt = RoiTargetSampler(RoiTargetConfig(rois_per_frame=5, add_gt_to_candidates=True))
+    t = with_gt.sample(boxes, labels, valid, scores, gt)
     assert t.valid.all() and torch.allclose(t.iou, torch.ones(1, 5))
+    t = RoiTargetSampler(RoiTargetConfig(rois_per_frame=5)).sample(boxes, labels, valid, scores, gt)
+    assert not t.valid.any()  # the official sampler: proposals only, none here
     empty_gt = GroundTruth(gt.boxes, gt.labels, torch.zeros(1, 1, dtype=torch.bool))
-    t = RoiTargetSampler(RoiTargetConfig(rois_per_frame=5)).sample(boxes, labels, valid, scores, empty_gt)
+    t = with_gt.sample(boxes, labels, valid, scores, empty_gt)
     assert not t.valid.any()  # nothing to sample from
 
 

@@ -1,13 +1,16 @@
 """ROI target sampling (OpenPCDet's ``ProposalTargetLayer`` semantics, per frame).
 
-Candidates are the frame's valid proposals plus, in training, its valid ground-truth boxes. Each
-candidate is matched to the ground-truth box of the *same class* with the highest 3D IoU
-(``box_ops.iou_3d``); candidates of a class without ground truth get IoU 0. Sampling of
-``rois_per_frame`` ROIs:
+Candidates are the frame's valid proposals (and, with ``add_gt_to_candidates``, its valid
+ground-truth boxes: off by default, as in the official ``sample_rois_for_rcnn``). Each candidate
+is matched to the ground-truth box of the *same class* with the highest 3D IoU (``box_ops.iou_3d``);
+candidates of a class without ground truth get IoU 0. Sampling of ``rois_per_frame`` ROIs:
 
 * foreground: IoU >= ``fg_iou`` — at most ``round(fg_ratio * S)``, without replacement;
 * background: hard ``[bg_iou_lo, bg_iou)`` and easy ``[0, bg_iou_lo)``; ``hard_bg_ratio`` of the
-  background quota from the hard ones (when both kinds exist), drawn with replacement;
+  background quota from the hard ones (when both kinds exist), drawn with replacement. The official
+  sampler's hard band is ``[CLS_BG_THRESH_LO, REG_FG_THRESH)``, so ``bg_iou`` equals ``reg_fg_iou``
+  there and no IoU falls between background and foreground; a lower ``bg_iou`` leaves a gap that is
+  never sampled;
 * without any background, the S slots are filled with foreground drawn with replacement; without
   foreground, all S are background; with neither (no candidate, or all in the gap between
   ``bg_iou`` and ``fg_iou``), the frame gets no ROI (all slots invalid).
@@ -34,20 +37,25 @@ __all__ = ["RoiTargetConfig", "RoiTargets", "RoiTargetSampler", "normalised_iou"
 
 @dataclass(frozen=True)
 class RoiTargetConfig:
-    """Defaults: the official ``swh_kitti.yaml`` TARGET_CONFIG. ``bg_iou`` (0.25) is the upper end of
-    the hard background as the issue specifies; OpenPCDet's sampler uses ``reg_fg_iou`` (0.55) there,
-    set ``bg_iou=0.55`` to reproduce it."""
+    """Defaults: the official ``swh_kitti.yaml`` TARGET_CONFIG read through the official sampler
+    (OpenPCDet's ``ProposalTargetLayer.subsample_rois``, which APRO3D-Net's head inherits): foreground
+    at IoU >= min(REG_FG_THRESH, CLS_FG_THRESH) = 0.55, hard background in [CLS_BG_THRESH_LO,
+    REG_FG_THRESH) = [0.1, 0.55), and the ground-truth boxes are not candidates.
+
+    Options beyond the official sampler: ``bg_iou`` below ``fg_iou`` (e.g. 0.25) leaves the IoUs in
+    between unsampled; ``add_gt_to_candidates=True`` adds each frame's ground truth to the candidates
+    (a sure foreground ROI while the RPN's proposals are still poor)."""
 
     rois_per_frame: int = 128
     fg_ratio: float = 0.5
     fg_iou: float = 0.55
-    bg_iou: float = 0.25
+    bg_iou: float = 0.55
     bg_iou_lo: float = 0.1
     hard_bg_ratio: float = 0.8
     cls_fg_iou: float = 0.75
     cls_bg_iou: float = 0.25
     reg_fg_iou: float = 0.55
-    add_gt_to_candidates: bool = True
+    add_gt_to_candidates: bool = False
     cls_score_type: Literal["roi_iou", "cls"] = "roi_iou"
 
     def __post_init__(self) -> None:
