@@ -1,6 +1,13 @@
 # APRO3D-Net on KITTI: the paper's recipe (swh_kitti.yaml) — SECOND RPN + ROI Feature Encoder,
 # 100 epochs, batch 24 in total (e.g. torchrun --nproc_per_node 8 with 3 frames per GPU), one-cycle lr 0.01.
 _base_: second.yaml
+data:
+  augment:
+    gt_sampling:  # swh_kitti.yaml SAMPLE_GROUPS, on top of the scene (LIMIT_WHOLE_SCENE: False)
+      Car: 15
+      Pedestrian: 10
+      Cyclist: 10
+    gt_limit_whole_scene: false
 model:
   architecture: apro3d
   refiner:

@@ -11,11 +11,14 @@ data:
   fov_only: true
   image_shapes: null
   augment:
-    gt_sampling:
-      Car: 15
-      Pedestrian: 10
-      Cyclist: 10
+    gt_sampling:  # kitti_dataset.yaml SAMPLE_GROUPS, topped up (LIMIT_WHOLE_SCENE: True)
+      Car: 20
+      Pedestrian: 15
+      Cyclist: 15
     gt_min_points: 5
+    gt_limit_whole_scene: true
+    gt_drop_difficulties: [-1]
+    shuffle_points: true
     flip_x: true
     rotation: [-0.78539816, 0.78539816]
     scaling: [0.95, 1.05]

@@ -12,8 +12,11 @@ data:
   fov_only: true
   image_shapes: null
   augment:
-    gt_sampling: {Car: 15, Pedestrian: 10, Cyclist: 10}
+    gt_sampling: {Car: 20, Pedestrian: 15, Cyclist: 15}  # kitti_dataset.yaml, topped up
     gt_min_points: 5
+    gt_limit_whole_scene: true
+    gt_drop_difficulties: [-1]
+    shuffle_points: true
     flip_x: true
     rotation: [-0.78539816, 0.78539816]
     scaling: [0.95, 1.05]

@@ -13,6 +13,7 @@ data:
   augment:
     gt_sampling: {}
     gt_min_points: 5
+    shuffle_points: true
     flip_x: true
     rotation: [-0.3925, 0.3925]
     scaling: [0.95, 1.05]

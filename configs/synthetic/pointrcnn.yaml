@@ -15,6 +15,7 @@ data:
   augment:
     gt_sampling: {}
     gt_min_points: 5
+    shuffle_points: true
     flip_x: true
     rotation: [-0.78539816, 0.78539816]
     scaling: [0.95, 1.05]

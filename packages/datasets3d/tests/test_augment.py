@@ -200,3 +200,55 @@ def test_gt_sampling_is_reproducible_and_validates(database, kitti):
         GTSampler(database, CLASSES, {"Car": 3}, min_points={"Cyclist": 3})
     with pytest.raises(ValueError, match="label"):
         sampler(kitti.read_frame("000000"), np.random.default_rng(0))
+
+
+def _grid_database(n: int, difficulty) -> GTDatabase:
+    """n 2 m cars on a 10 m grid (no two overlap), 10 points each, with the given difficulties."""
+    xy = np.array([(10.0 * (i % 8) + 5.0, 10.0 * (i // 8) - 30.0) for i in range(n)])
+    boxes = np.c_[xy, np.full(n, -1.0), np.full((n, 3), 2.0), np.zeros(n)].astype(np.float32)
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([np.c_[b[:3] + rng.uniform(-0.9, 0.9, (10, 3)), np.ones((10, 1))] for b in boxes])
+    return GTDatabase(names=np.array(["Car"] * n), boxes=boxes, difficulty=np.asarray(difficulty, np.int8),
+                      frame_ids=np.array([f"{i:06d}" for i in range(n)]), points=pts.astype(np.float32),
+                      offsets=np.arange(n + 1, dtype=np.int64) * 10)
+
+
+def _scene_with_cars(k: int) -> Frame:
+    """k cars far from every database box (y 60 m and beyond), and a few background points."""
+    boxes = np.array([[5.0 + 10 * i, 60.0, -1.0, 2.0, 2.0, 2.0, 0.0] for i in range(k)], np.float32).reshape(k, 7)
+    points = np.c_[np.random.default_rng(1).uniform(-5, 0, (50, 3)), np.ones(50)].astype(np.float32)
+    return Frame("s", points, boxes, np.array(["Car"] * k), np.zeros(k, np.int8),
+                 annotations={"label": np.zeros(k, np.int64)})
+
+
+def test_gt_sampling_tops_up_or_samples_on_top():
+    """limit_whole_scene (kitti_dataset.yaml) tops a 3-car frame up to 5 cars; without it
+    (swh_kitti.yaml) 5 cars are pasted on top of the 3. No drawn box can collide here, so the
+    counts are exact."""
+    database = _grid_database(40, np.zeros(40))
+    frame = _scene_with_cars(3)
+    top_up = GTSampler(database, CLASSES, {"Car": 5}, min_points=5, limit_whole_scene=True)
+    on_top = GTSampler(database, CLASSES, {"Car": 5}, min_points=5, limit_whole_scene=False)
+    for seed in range(5):
+        assert int(top_up(frame, np.random.default_rng(seed)).annotations["gt_sampled"].sum()) == 2
+        assert int(on_top(frame, np.random.default_rng(seed)).annotations["gt_sampled"].sum()) == 5
+    # a frame already holding more than the count: topping up adds none, on top still adds 5
+    crowded = _scene_with_cars(7)
+    assert top_up(crowded, np.random.default_rng(0)).num_boxes == 7
+    assert on_top(crowded, np.random.default_rng(0)).num_boxes == 12
+
+
+def test_gt_sampling_drops_the_listed_difficulties():
+    """filter_by_difficulty [-1]: objects without a KITTI difficulty level never enter the pool."""
+    difficulty = np.array([-1, 0, 1, 2] * 10)
+    database = _grid_database(40, difficulty)
+    sampler = GTSampler(database, CLASSES, {"Car": 30}, min_points=5, drop_difficulties=[-1])
+    assert sampler.pools["Car"].tolist() == np.nonzero(difficulty != -1)[0].tolist()
+    out = sampler(_scene_with_cars(0), np.random.default_rng(0))
+    assert out.num_boxes == 30 and set(out.difficulty.tolist()) <= {0, 1, 2}
+    keep_all = GTSampler(database, CLASSES, {"Car": 30}, min_points=5)
+    assert keep_all.pools["Car"].size == 40
+    with pytest.raises(ValueError, match="drop_difficulties"):
+        GTSampler(database, CLASSES, {"Car": 3}, drop_difficulties=["hard"])
+    with pytest.raises(ValueError, match="limit_whole_scene"):
+        GTSampler(database, CLASSES, {"Car": 3}, limit_whole_scene="yes")

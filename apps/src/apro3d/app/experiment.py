@@ -33,10 +33,20 @@ __all__ = [
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """Training-time augmentation (OpenPCDet's KITTI recipe by default)."""
+    """Training-time augmentation (OpenPCDet's KITTI recipe by default).
+
+    ``gt_limit_whole_scene``: GT sampling tops each class up to its count (True, OpenPCDet's
+    ``kitti_dataset.yaml``) or pastes the count on top of the scene (False, APRO3D-Net's
+    ``swh_kitti.yaml``); ``gt_drop_difficulties``: difficulty levels left out of the database (both
+    official configs drop -1). ``shuffle_points``: shuffle each training frame's points before the
+    voxel cap (OpenPCDet's ``shuffle_points``; evaluation never shuffles).
+    """
 
     gt_sampling: Mapping[str, int] = field(default_factory=dict)  # class -> objects per frame; {} = off
     gt_min_points: int = 5
+    gt_limit_whole_scene: bool = True
+    gt_drop_difficulties: tuple[int, ...] = (-1,)
+    shuffle_points: bool = True
     flip_x: bool = True
     rotation: tuple[float, float] | None = (-0.78539816, 0.78539816)
     scaling: tuple[float, float] | None = (0.95, 1.05)
@@ -263,6 +273,7 @@ class TrainingFrames:
             RandomFlipX,
             RandomRotation,
             RandomScaling,
+            ShufflePoints,
             build_gt_database,
         )
 
@@ -276,7 +287,8 @@ class TrainingFrames:
         if aug.gt_sampling:
             database = build_gt_database(self.source, classes=list(aug.gt_sampling))
             steps.append(GTSampler(database, list(aug.gt_sampling), dict(aug.gt_sampling),
-                                   min_points=aug.gt_min_points))
+                                   min_points=aug.gt_min_points, limit_whole_scene=aug.gt_limit_whole_scene,
+                                   drop_difficulties=aug.gt_drop_difficulties))
         if aug.flip_x:
             steps.append(RandomFlipX())
         if aug.rotation is not None:
@@ -284,14 +296,21 @@ class TrainingFrames:
         if aug.scaling is not None:
             steps.append(RandomScaling(aug.scaling))
         self.augmentation = Compose(steps) if steps else None
+        self.shuffle = ShufflePoints() if aug.shuffle_points else None
 
     def __len__(self) -> int:
         return len(self.source)
 
     def get(self, index: int, rng: np.random.Generator):
-        from apro3d.datasets3d.cropping import crop_to_range
+        return prepare_training_frame(self.source[index], self.augmentation, self.range, self.shuffle, rng)
 
-        frame = self.source[index]
-        if self.augmentation is not None:
-            frame = self.augmentation(frame, rng)
-        return crop_to_range(frame, self.range)
+
+def prepare_training_frame(frame, augmentation, point_cloud_range, shuffle, rng: np.random.Generator):
+    """OpenPCDet's training order: augment, crop to the range, shuffle the points (the voxel cap
+    then keeps a uniform sample of the voxels, pasted objects included)."""
+    from apro3d.datasets3d.cropping import crop_to_range
+
+    if augmentation is not None:
+        frame = augmentation(frame, rng)
+    frame = crop_to_range(frame, point_cloud_range)
+    return frame if shuffle is None else shuffle(frame, rng)

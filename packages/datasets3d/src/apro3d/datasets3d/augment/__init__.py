@@ -1,4 +1,5 @@
-"""Training-time augmentation: GT database and sampling, global flip / rotation / scaling.
+"""Training-time augmentation: GT database and sampling, global flip / rotation / scaling,
+the point shuffle before voxelisation.
 
 Every augmentation is a callable ``(frame, rng) -> frame``; chain them with :class:`Compose` and
 hand the result to ``TorchFrameDataset(..., augmentation=...)``. Names resolve lazily.
@@ -15,6 +16,7 @@ _EXPORTS = {
     "RandomFlipX": "transforms",
     "RandomRotation": "transforms",
     "RandomScaling": "transforms",
+    "ShufflePoints": "transforms",
     "Compose": "transforms",
 }
 

@@ -1,9 +1,15 @@
 """Ground-truth sampling: paste objects from the database into a training frame.
 
-Per class, the frame is filled up to ``sample_counts[class]`` objects with database objects that
-have at least ``min_points`` points and whose box overlaps (BEV IoU > 0) neither a box already in
-the frame nor one sampled before it. Scene points inside a sampled box are removed and replaced by
-the sampled object's points, so every sampled box holds exactly its recorded points.
+Per class, ``sample_counts[class]`` database objects are drawn: with ``limit_whole_scene`` (OpenPCDet's
+``kitti_dataset.yaml``: SECOND, Part-A², PointRCNN) the frame is topped up to that many objects of
+the class, counting those it already holds; without it (the official APRO3D-Net ``swh_kitti.yaml``)
+that many are drawn on top of the scene. The database pool of a class holds the objects with at
+least ``min_points`` points and a difficulty not in ``drop_difficulties`` (both official configs drop
+-1, KITTI's "no difficulty level"). A drawn object is kept when its box overlaps (BEV IoU > 0)
+neither a box already in the frame nor one kept before it, so fewer may be pasted. Scene points
+inside a sampled box are removed and replaced by the sampled object's points, so every sampled box
+holds exactly its recorded points. Road planes (OpenPCDet's ``USE_ROAD_PLANE``) are not used: the
+objects are pasted at their recorded height.
 """
 
 from __future__ import annotations
@@ -20,11 +26,14 @@ __all__ = ["GTSampler"]
 
 class GTSampler:
     """database: a :class:`GTDatabase`; classes: the training classes (``annotations["label"]``
-    indexes them); sample_counts: class → objects wanted per frame (e.g. Car 15, Pedestrian 10,
-    Cyclist 10); min_points: class → minimum points (or one int for all)."""
+    indexes them); sample_counts: class → objects per frame (e.g. Car 15, Pedestrian 10, Cyclist 10);
+    min_points: class → minimum points (or one int for all); limit_whole_scene: top the frame up to
+    the count (True) or draw the count on top of it (False); drop_difficulties: difficulty levels
+    left out of the pools."""
 
     def __init__(self, database: GTDatabase, classes: Sequence[str], sample_counts: Mapping[str, int],
-                 min_points: Mapping[str, int] | int = 5) -> None:
+                 min_points: Mapping[str, int] | int = 5, *, limit_whole_scene: bool = True,
+                 drop_difficulties: Sequence[int] = ()) -> None:
         if not isinstance(database, GTDatabase):
             raise ValueError(f"database: expected a GTDatabase, got {type(database).__name__}")
         self.database = database
@@ -42,8 +51,16 @@ class GTSampler:
             self.min_points = {c: int(min_points.get(c, 0)) for c in self.sample_counts}
         else:
             self.min_points = {c: int(min_points) for c in self.sample_counts}
+        if not isinstance(limit_whole_scene, (bool, np.bool_)):
+            raise ValueError(f"limit_whole_scene: expected a bool, got {limit_whole_scene!r}")
+        self.limit_whole_scene = bool(limit_whole_scene)
+        try:
+            self.drop_difficulties = tuple(int(d) for d in drop_difficulties)
+        except (TypeError, ValueError):
+            raise ValueError(f"drop_difficulties: expected a sequence of ints, got {drop_difficulties!r}") from None
         n = database.num_points
-        self.pools = {c: np.nonzero((database.names == c) & (n >= self.min_points[c]))[0]
+        kept = ~np.isin(database.difficulty, self.drop_difficulties)
+        self.pools = {c: np.nonzero((database.names == c) & (n >= self.min_points[c]) & kept)[0]
                       for c in self.sample_counts}
 
     def __call__(self, frame: Frame, rng: np.random.Generator) -> Frame:
@@ -60,7 +77,7 @@ class GTSampler:
         current = frame.boxes.astype(np.float32)
         chosen: list[int] = []
         for name, wanted in self.sample_counts.items():
-            need = wanted - int(np.sum(frame.names == name))
+            need = wanted - int(np.sum(frame.names == name)) if self.limit_whole_scene else wanted
             pool = self.pools[name]
             if need <= 0 or pool.size == 0:
                 continue

@@ -14,7 +14,7 @@ import numpy as np
 
 from apro3d.datasets3d.frame import Frame
 
-__all__ = ["RandomFlipX", "RandomRotation", "RandomScaling", "Compose", "replace_geometry"]
+__all__ = ["RandomFlipX", "RandomRotation", "RandomScaling", "ShufflePoints", "Compose", "replace_geometry"]
 
 _CAMERA_ANNOTATIONS = ("alpha", "bbox")
 
@@ -37,6 +37,22 @@ def _wrap(a: np.ndarray) -> np.ndarray:
 def _check_frame(frame: Frame) -> None:
     if not isinstance(frame, Frame):
         raise ValueError(f"frame: expected an apro3d.datasets3d.Frame, got {type(frame).__name__}")
+
+
+class ShufflePoints:
+    """Put the points in a random order (boxes untouched): OpenPCDet's ``shuffle_points``, train only.
+
+    A voxeliser with a voxel cap keeps voxels first come, first served, and GT sampling appends the
+    pasted objects' points at the end; without a shuffle, a frame at the cap loses the pasted
+    objects' voxels first. After the shuffle every voxel is equally likely to be kept."""
+
+    def __call__(self, frame: Frame, rng: np.random.Generator) -> Frame:
+        _check_frame(frame)
+        order = rng.permutation(len(frame.points))
+        meta = dict(frame.meta)
+        meta["augmentations"] = (*frame.meta.get("augmentations", ()), "shuffle_points")
+        return Frame(frame.frame_id, np.ascontiguousarray(frame.points[order]), frame.boxes, frame.names,
+                     frame.difficulty, frame.calib, frame.image_shape, frame.annotations, meta)
 
 
 class RandomFlipX:
