@@ -156,7 +156,7 @@ def cmd_ablate(args) -> int:
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
-    run_demo(Path(args.out), minutes=args.minutes)
+    run_demo(Path(args.out), args.steps, minutes=args.minutes)
     return 0
 
 
@@ -166,9 +166,16 @@ def build_parser() -> argparse.ArgumentParser:
                                      "two-stage 3D object detectors on LiDAR point clouds.")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("demo", help="train SECOND + RFE on the synthetic world for a CPU budget, evaluate, draw")
+    p = sub.add_parser("demo", help="train SECOND + RFE on the synthetic world for a fixed number of seeded "
+                       "steps, evaluate, draw")
     p.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
-    p.add_argument("--minutes", type=float, default=8.0, help="training budget in minutes (default: 8)")
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--steps", type=int, default=None,
+                        help="training steps: the same result on every machine (default: the demo's "
+                        "DEMO_STEPS, printed when it starts)")
+    length.add_argument("--minutes", type=float, default=None,
+                        help="instead of --steps, a wall-clock training budget (the result then depends on "
+                        "the machine's speed)")
     p.set_defaults(func=cmd_demo)
 
     from .ablation import DATASETS, EXPERIMENTS

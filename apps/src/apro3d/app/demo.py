@@ -1,9 +1,11 @@
 """``apro3d demo``: the embedded default, end to end on a CPU.
 
 1. generate the synthetic KITTI-format world under ``OUT/synthetic`` (once);
-2. train SECOND + RFE (``configs/synthetic/apro3d.yaml``) for a wall-clock budget: a short timed
-   calibration on a copy of the model sets the one-cycle schedule's length so that it completes
-   within the budget;
+2. train SECOND + RFE (``configs/synthetic/apro3d.yaml``) for a fixed, seeded number of steps
+   (``DEMO_STEPS`` unless ``--steps`` says otherwise), so the same command gives the same model on
+   every machine and only the duration differs; a couple of timed steps on a throwaway copy of the
+   model give the time estimate printed up front. ``--minutes`` instead fits the one-cycle
+   schedule to a wall-clock budget (the result then depends on the machine's speed);
 3. evaluate on the synthetic val split with the official KITTI metric — the refined detections and
    the RPN's own (SECOND alone, its standard post-processing) from the same run;
 4. draw bird's-eye views of a few val frames (GT green, detections red).
@@ -36,7 +38,11 @@ from .precise_bn import recalibrate_batchnorm
 from .render import render_bev
 from .trainer import Trainer
 
-__all__ = ["run_demo", "find_config"]
+__all__ = ["run_demo", "find_config", "DEMO_STEPS", "demo_schedule"]
+
+#: The demo's training length. Sized so that the whole demo (data, training, evaluation, pictures)
+#: takes at most 12 minutes on a quiet 2-core CPU; the measurement is in the README.
+DEMO_STEPS = 900
 
 
 def find_config(relative: str) -> Path:
@@ -100,40 +106,62 @@ def recalibrate_demo_batchnorm(model, dataset, cfg, batches: int) -> int:
     return recalibrate_batchnorm(model, gen(), model_loss)
 
 
-def run_demo(out: Path, minutes: float = 8.0, *, config: str = "synthetic/apro3d.yaml",
-             render_frames: int = 4, overrides: tuple[str, ...] = (), bn_batches: int = 24) -> dict:
-    if minutes <= 0:
+def demo_schedule(cfg, dataset_size: int, *, steps: int | None, minutes: float | None, step_s: float):
+    """The training config of the demo: ``steps`` optimiser steps (a whole one-cycle schedule of that
+    length, no wall-clock stop), or, with ``minutes``, as many steps as ``step_s`` seconds each fit in
+    90 % of the budget, with the budget as a hard stop."""
+    if minutes is not None:
+        steps = max(4, int(0.9 * minutes * 60.0 / step_s))  # margin: steady steps run a little slower
+    steps_per_epoch = max(1, dataset_size // cfg.train.batch_size)
+    epochs = -(-steps // steps_per_epoch)
+    return dataclasses.replace(cfg.train, epochs=epochs, max_steps=steps, max_minutes=minutes, log_every=1)
+
+
+def run_demo(out: Path, steps: int | None = None, *, minutes: float | None = None,
+             config: str = "synthetic/apro3d.yaml", render_frames: int = 4, overrides: tuple[str, ...] = (),
+             bn_batches: int = 24) -> dict:
+    if steps is not None and minutes is not None:
+        raise ValueError(f"--steps and --minutes: give one of them, got steps={steps} and minutes={minutes}")
+    if minutes is not None and not minutes > 0:
         raise ValueError(f"--minutes: expected a positive budget, got {minutes}")
+    if minutes is None:
+        steps = DEMO_STEPS if steps is None else steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"--steps: expected a positive number of training steps, got {steps!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    started = time.monotonic()
+    started, cpu_started = time.monotonic(), time.process_time()
     cfg = load_config(find_config(config), [f"data.root={out / 'synthetic'}", *overrides])
     print(f"[1/4] data: {cfg.data.root}")
     ensure_synthetic(cfg.data)
     dataset = TrainingFrames(cfg)
+    data_s, data_cpu = time.monotonic() - started, time.process_time() - cpu_started
 
-    print(f"[2/4] training {cfg.model.architecture} for {minutes:g} min on {torch.get_num_threads()} threads "
-          f"({len(dataset)} training frames, batch {cfg.train.batch_size})")
+    length = f"{minutes:g} min" if minutes is not None else f"{steps} steps"
+    print(f"[2/4] training {cfg.model.architecture} for {length} on {torch.get_num_threads()} threads "
+          f"({len(dataset)} training frames, batch {cfg.train.batch_size}, seed {cfg.train.seed})")
     step_s = _seconds_per_step(cfg, dataset)
-    budget_s = minutes * 60.0
-    steps = max(4, int(0.9 * budget_s / step_s))  # margin: steady steps run a little slower
-    steps_per_epoch = len(dataset) // cfg.train.batch_size
-    epochs = -(-steps // steps_per_epoch)
-    train_cfg = dataclasses.replace(cfg.train, epochs=epochs, max_steps=steps, max_minutes=minutes, log_every=1)
+    train_cfg = demo_schedule(cfg, len(dataset), steps=steps, minutes=minutes, step_s=step_s)
     cfg = dataclasses.replace(cfg, train=train_cfg)
-    print(f"      {step_s:.2f} s per step -> a one-cycle schedule of {steps} steps ({epochs} epochs)")
+    estimate = train_cfg.max_steps * step_s / 60
+    print(f"      {step_s:.2f} s per step (2 timed steps) -> a one-cycle schedule of {train_cfg.max_steps} steps "
+          f"({train_cfg.epochs} epochs); training should take about {estimate:.0f} min on this machine as "
+          f"busy as it is now")
     run_dir = out / "run"
     save_yaml(cfg, run_dir / "config.yaml")
     torch.manual_seed(cfg.train.seed)
     trainer = Trainer(build_model(cfg.model), dataset, collate_for_model, model_loss, train=cfg.train,
                       optim=cfg.optim, out_dir=run_dir, architecture=cfg.model.architecture,
                       extra_state={"config": to_dict(cfg)})
+    cpu = time.process_time()
     summary = trainer.fit()
-    print(f"      {summary['global_step']} steps in {summary['seconds'] / 60:.1f} min")
+    train_s, train_cpu = summary["seconds"], time.process_time() - cpu
+    print(f"      {summary['global_step']} steps in {train_s / 60:.1f} min")
     n_bn = recalibrate_demo_batchnorm(trainer.module, dataset, cfg, bn_batches)
     trainer.save()
     print(f"      BatchNorm statistics re-estimated on {n_bn} training batches")
 
+    eval_started, eval_cpu = time.monotonic(), time.process_time()
     print("[3/4] evaluating on the val split (official KITTI metric, R40)")
     detector = Detector(cfg, copy.deepcopy(trainer.module))
     results = evaluate_split(detector, cfg.data.val_split, out / "results", stages=("first_stage", "final"))
@@ -155,9 +183,16 @@ def run_demo(out: Path, minutes: float = 8.0, *, config: str = "synthetic/apro3d
                                    extent=(pcr[0], pcr[1], pcr[3], pcr[4]),
                                    title=f"{frame.frame_id}: GT green, SECOND + RFE red"))
     total = (time.monotonic() - started) / 60
+    other_s = total * 60 - data_s - train_s
     print(f"done in {total:.1f} min. Everything is under {out}:")
     print(f"  checkpoint      {run_dir / 'last.pt'}  (apro3d eval --checkpoint ... / apro3d predict ...)")
     print(f"  training log    {run_dir / 'train_log.jsonl'}")
     print(f"  metrics         {out / 'metrics.json'}  (result files in {out / 'results'})")
     print(f"  pictures        {out / 'pictures'}  ({len(pictures)} BEV PNGs)")
-    return {"results": results, "summary": summary, "pictures": pictures, "minutes": total}
+    return {"results": results, "summary": summary, "pictures": pictures, "minutes": total,
+            "seconds_per_step_estimate": step_s,
+            "phase_seconds": {"data": data_s, "train": train_s, "eval_and_pictures": time.monotonic() - eval_started,
+                              "other": other_s},
+            "phase_cpu_seconds": {"data": data_cpu, "train": train_cpu,
+                                  "eval_and_pictures": time.process_time() - eval_cpu,
+                                  "total": time.process_time() - cpu_started}}

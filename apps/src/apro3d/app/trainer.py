@@ -212,11 +212,13 @@ class Trainer:
     def _progress(self, losses: Mapping[str, float], speed: float) -> None:
         if not (self.cfg.progress and self.ctx.is_main):
             return
-        done = self.step_in_epoch / self.steps_per_epoch
+        done = min(self.global_step / max(self.total_steps, 1), 1.0)  # the whole schedule
         bar = "#" * int(24 * done) + "-" * (24 - int(24 * done))
         loss = losses.get("loss", float("nan"))
+        eta = (self.total_steps - self.global_step) / max(speed, 1e-9)
         print(f"\repoch {self.epoch + 1}/{self.cfg.epochs} [{bar}] step {self.global_step}/{self.total_steps}"
-              f" loss {loss:.4f} {speed:.2f} it/s", end="", file=sys.stderr, flush=True)
+              f" loss {loss:.4f} {speed:.2f} it/s ETA {int(eta // 60)}:{int(eta % 60):02d}", end="",
+              file=sys.stderr, flush=True)
 
     def _batches(self, epoch: int, start: int) -> Sequence[list[int]]:
         self.sampler.set_epoch(epoch)
