@@ -40,8 +40,11 @@ from .trainer import Trainer
 
 __all__ = ["run_demo", "find_config", "DEMO_STEPS", "demo_schedule"]
 
-#: The demo's training length. Sized so that the whole demo (data, training, evaluation, pictures)
-#: takes at most 12 minutes on a quiet 2-core CPU; the measurement is in the README.
+#: The demo's training length, sized so that the whole demo (data, training, evaluation, pictures)
+#: takes at most 12 minutes on a quiet 2-core CPU: about 0.53 s per step there (issue 16: 902 steps
+#: in 8 minutes) is 8.0 minutes of training; everything else took 172 s of CPU time (data 65 s,
+#: calibration and BatchNorm re-estimation 52 s, evaluation and pictures 55 s) in a 40-step run on
+#: one thread at load average 12-16, an upper bound for a quiet machine. Estimate: <= 10.9 minutes.
 DEMO_STEPS = 900
 
 
