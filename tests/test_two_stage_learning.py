@@ -167,8 +167,9 @@ def test_refinement_improves_held_out_proposals(tmp_path):
     root = tmp_path / "synthetic"
     generate_dataset(root, frames=56, seed=11, val_frames=8)
     config = Path(__file__).resolve().parents[1] / "configs" / "synthetic" / "apro3d.yaml"
+    # the figures above were measured before the training shuffle existed: keep that setting
     cfg = load_config(config, [f"data.root={root}", "train.progress=false", "train.max_steps=480",
-                               "train.epochs=20"])
+                               "train.epochs=20", "data.augment.shuffle_points=false"])
     data = TrainingFrames(cfg)
     torch.manual_seed(0)
     trainer = Trainer(build_model(cfg.model), data, collate_for_model, model_loss, train=cfg.train,
