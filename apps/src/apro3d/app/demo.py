@@ -186,7 +186,8 @@ def run_demo(out: Path, steps: int | None = None, *, minutes: float | None = Non
                                    extent=(pcr[0], pcr[1], pcr[3], pcr[4]),
                                    title=f"{frame.frame_id}: GT green, SECOND + RFE red"))
     total = (time.monotonic() - started) / 60
-    other_s = total * 60 - data_s - train_s
+    eval_s, eval_cpu = time.monotonic() - eval_started, time.process_time() - eval_cpu
+    other_s = total * 60 - data_s - train_s - eval_s  # the timed steps, BatchNorm re-estimation
     print(f"done in {total:.1f} min. Everything is under {out}:")
     print(f"  checkpoint      {run_dir / 'last.pt'}  (apro3d eval --checkpoint ... / apro3d predict ...)")
     print(f"  training log    {run_dir / 'train_log.jsonl'}")
@@ -194,8 +195,6 @@ def run_demo(out: Path, steps: int | None = None, *, minutes: float | None = Non
     print(f"  pictures        {out / 'pictures'}  ({len(pictures)} BEV PNGs)")
     return {"results": results, "summary": summary, "pictures": pictures, "minutes": total,
             "seconds_per_step_estimate": step_s,
-            "phase_seconds": {"data": data_s, "train": train_s, "eval_and_pictures": time.monotonic() - eval_started,
-                              "other": other_s},
-            "phase_cpu_seconds": {"data": data_cpu, "train": train_cpu,
-                                  "eval_and_pictures": time.process_time() - eval_cpu,
+            "phase_seconds": {"data": data_s, "train": train_s, "eval_and_pictures": eval_s, "other": other_s},
+            "phase_cpu_seconds": {"data": data_cpu, "train": train_cpu, "eval_and_pictures": eval_cpu,
                                   "total": time.process_time() - cpu_started}}
