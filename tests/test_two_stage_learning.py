@@ -92,7 +92,7 @@ def _detector():
         reg_fc=(64,),
         dropout=0.0,
         max_drop_path=0.0,
-        targets=RoiTargetConfig(rois_per_frame=32),
+        targets=RoiTargetConfig(rois_per_frame=32, bg_iou=0.25, add_gt_to_candidates=True),
     )
     det = TwoStageDetector(SECONDRPN(cfg), RoiFeatureEncoder(rfe_cfg))
     for m in det.modules():
@@ -167,8 +167,9 @@ def test_refinement_improves_held_out_proposals(tmp_path):
     root = tmp_path / "synthetic"
     generate_dataset(root, frames=56, seed=11, val_frames=8)
     config = Path(__file__).resolve().parents[1] / "configs" / "synthetic" / "apro3d.yaml"
+    # the figures above were measured before the training shuffle existed: keep that setting
     cfg = load_config(config, [f"data.root={root}", "train.progress=false", "train.max_steps=480",
-                               "train.epochs=20"])
+                               "train.epochs=20", "data.augment.shuffle_points=false"])
     data = TrainingFrames(cfg)
     torch.manual_seed(0)
     trainer = Trainer(build_model(cfg.model), data, collate_for_model, model_loss, train=cfg.train,

@@ -1,6 +1,13 @@
 # APRO3D-Net on KITTI: the paper's recipe (swh_kitti.yaml) — SECOND RPN + ROI Feature Encoder,
 # 100 epochs, batch 24 in total (e.g. torchrun --nproc_per_node 8 with 3 frames per GPU), one-cycle lr 0.01.
 _base_: second.yaml
+data:
+  augment:
+    gt_sampling:  # swh_kitti.yaml SAMPLE_GROUPS, on top of the scene (LIMIT_WHOLE_SCENE: False)
+      Car: 15
+      Pedestrian: 10
+      Cyclist: 10
+    gt_limit_whole_scene: false
 model:
   architecture: apro3d
   refiner:
@@ -34,13 +41,13 @@ model:
       rois_per_frame: 128
       fg_ratio: 0.5
       fg_iou: 0.55
-      bg_iou: 0.25
+      bg_iou: 0.55
       bg_iou_lo: 0.1
       hard_bg_ratio: 0.8
       cls_fg_iou: 0.75
       cls_bg_iou: 0.25
       reg_fg_iou: 0.55
-      add_gt_to_candidates: true
+      add_gt_to_candidates: false
     loss:
       cls_weight: 1.0
       reg_weight: 1.0

@@ -11,11 +11,14 @@ data:
   fov_only: true
   image_shapes: null
   augment:
-    gt_sampling:
-      Car: 15
-      Pedestrian: 10
-      Cyclist: 10
+    gt_sampling:  # kitti_dataset.yaml SAMPLE_GROUPS, topped up (LIMIT_WHOLE_SCENE: True)
+      Car: 20
+      Pedestrian: 15
+      Cyclist: 15
     gt_min_points: 5
+    gt_limit_whole_scene: true
+    gt_drop_difficulties: [-1]
+    shuffle_points: true
     flip_x: true
     rotation: [-0.78539816, 0.78539816]
     scaling: [0.95, 1.05]
@@ -111,7 +114,7 @@ model:
       cls_fg_iou: 0.75
       cls_bg_iou: 0.25
       reg_fg_iou: 0.65
-      add_gt_to_candidates: true
+      add_gt_to_candidates: false
       cls_score_type: roi_iou
     loss:
       cls_weight: 1.0

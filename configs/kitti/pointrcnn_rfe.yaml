@@ -12,8 +12,11 @@ data:
   fov_only: true
   image_shapes: null
   augment:
-    gt_sampling: {Car: 15, Pedestrian: 10, Cyclist: 10}
+    gt_sampling: {Car: 20, Pedestrian: 15, Cyclist: 15}  # kitti_dataset.yaml, topped up
     gt_min_points: 5
+    gt_limit_whole_scene: true
+    gt_drop_difficulties: [-1]
+    shuffle_points: true
     flip_x: true
     rotation: [-0.78539816, 0.78539816]
     scaling: [0.95, 1.05]
@@ -90,8 +93,8 @@ model:
     cls_fc: [256, 256]
     reg_fc: [256, 256]
     dropout: 0.3
-    targets: {rois_per_frame: 128, fg_ratio: 0.5, fg_iou: 0.55, bg_iou: 0.25, bg_iou_lo: 0.1, hard_bg_ratio: 0.8,
-      cls_fg_iou: 0.75, cls_bg_iou: 0.25, reg_fg_iou: 0.55, add_gt_to_candidates: true, cls_score_type: roi_iou}
+    targets: {rois_per_frame: 128, fg_ratio: 0.5, fg_iou: 0.55, bg_iou: 0.55, bg_iou_lo: 0.1, hard_bg_ratio: 0.8,
+      cls_fg_iou: 0.75, cls_bg_iou: 0.25, reg_fg_iou: 0.55, add_gt_to_candidates: false, cls_score_type: roi_iou}
     loss:
       cls_weight: 1.0
       reg_weight: 1.0
