@@ -212,7 +212,7 @@ def test_every_architecture_trains_evaluates_and_predicts_through_the_cli(name, 
     log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2] and all(np.isfinite(r["loss"]) for r in log)
     assert f"architecture: {name}\n" in (run / "config.yaml").read_text()
-    assert torch.load(run / "last.pt", map_location="cpu", weights_only=False)["architecture"] == name
+    assert torch.load(run / "last.pt", map_location="cpu", weights_only=True)["architecture"] == name
 
     metrics = tmp_path / "m.json"
     assert main(["eval", "--checkpoint", str(run / "last.pt"), "--out", str(tmp_path / "ev"),

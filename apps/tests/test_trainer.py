@@ -26,9 +26,9 @@ def test_ddp_two_processes_equal_single_process_with_same_total_batch(tmp_path):
     _run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
           str(WORKER), str(ddp), "8", "2"])
     _run([sys.executable, str(WORKER), str(single), "8", "2"])
-    r0 = torch.load(ddp / "params_rank0.pt")
-    r1 = torch.load(ddp / "params_rank1.pt")
-    one = torch.load(single / "params_rank0.pt")
+    r0 = torch.load(ddp / "params_rank0.pt", weights_only=True)
+    r1 = torch.load(ddp / "params_rank1.pt", weights_only=True)
+    one = torch.load(single / "params_rank0.pt", weights_only=True)
     for key in r0:
         torch.testing.assert_close(r0[key], r1[key], rtol=0, atol=0)  # ranks stay identical
         torch.testing.assert_close(r0[key], one[key], rtol=1e-6, atol=1e-7)  # = one process, batch 8

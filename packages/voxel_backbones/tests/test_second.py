@@ -77,7 +77,7 @@ class RPNContract:
         torch.save(a.state_dict(), buf)
         buf.seek(0)
         b = self.make_rpn().eval()
-        b.load_state_dict(torch.load(buf))
+        b.load_state_dict(torch.load(buf, weights_only=True))
         points, bs, _ = self.make_batch()
         with torch.no_grad():
             pa, pb = a(points, bs).proposals, b(points, bs).proposals

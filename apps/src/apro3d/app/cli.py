@@ -116,9 +116,18 @@ def cmd_predict(args) -> int:
 
 
 def cmd_convert(args) -> int:
+    import warnings
+
     from .convert import convert_checkpoint
 
-    out = convert_checkpoint(args.source, Path(args.checkpoint), Path(args.output), config=args.config)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        try:
+            out = convert_checkpoint(args.source, Path(args.checkpoint), Path(args.output), config=args.config,
+                                     trust_pickle=args.trust_pickle)
+        finally:
+            for w in caught:
+                print(f"apro3d: warning: {w.message}", file=sys.stderr)
     print(f"converted checkpoint written to {out}")
     return 0
 
@@ -233,6 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="the apro3d config describing the model")
     p.add_argument("checkpoint")
     p.add_argument("output")
+    p.add_argument("--trust-pickle", action="store_true",
+                   help="allow a full unpickle of CHECKPOINT when it holds more than tensors and plain data "
+                   "(it can run code from the file: only for files from a source you trust)")
     p.set_defaults(func=cmd_convert)
     return parser
 

@@ -4,11 +4,16 @@ The packages own the key mappings (``apro3d.voxel_backbones.convert.from_openpcd
 spconv 1.x weight layout included; ``apro3d.roi_refiners.convert.from_apro3d_official`` for the RFE
 and its auxiliary point head); this module only splits a whole-model state dict between them and
 loads the result strictly into the model that an apro3d config describes.
+
+The official file is read weights-only (tensors and plain data). Some carry other pickled objects
+(numpy scalars, argparse namespaces, ...), and a full unpickle runs whatever code the file names, so
+it happens only with ``trust_pickle=True`` (``apro3d convert --trust-pickle``) and a warning.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -16,7 +21,7 @@ import torch
 from torch import Tensor
 
 from .architectures import get_architecture, resolve
-from .checkpoint import save_checkpoint
+from .checkpoint import UnsafePickleError, read_weights_only, save_checkpoint
 from .config import to_dict
 from .experiment import AppConfig, build_model, load_config
 
@@ -73,11 +78,28 @@ def _load_strict(model: torch.nn.Module, state: Mapping[str, Tensor]) -> None:
     model.load_state_dict(state, strict=True)
 
 
-def convert_checkpoint(source: str, checkpoint: Path, output: Path, *, config: str | os.PathLike) -> Path:
+def _read_official(checkpoint: Path, trust_pickle: bool):
+    try:
+        return read_weights_only(checkpoint)
+    except UnsafePickleError as exc:
+        if not trust_pickle:
+            raise UnsafePickleError(f"{exc}; reading them runs code from the file. If you trust where it comes "
+                                    f"from, add --trust-pickle") from None
+    warnings.warn(f"{checkpoint}: fully unpickling it as asked (--trust-pickle): any code the file names "
+                  f"runs now; do this only for files from a source you trust", UserWarning, stacklevel=3)
+    return torch.load(checkpoint, map_location="cpu", weights_only=False)
+
+
+def convert_checkpoint(source: str, checkpoint: Path, output: Path, *, config: str | os.PathLike,
+                       trust_pickle: bool = False) -> Path:
+    """Convert an official checkpoint into an apro3d one (weights-only loadable) at ``output``.
+
+    ``trust_pickle``: allow a full unpickle of ``checkpoint`` when a weights-only read refuses it.
+    """
     if not Path(checkpoint).is_file():
         raise ValueError(f"checkpoint not found: {checkpoint}")
     cfg = load_config(config)
-    raw = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    raw = _read_official(Path(checkpoint), trust_pickle)
     state = raw.get("model_state", raw) if isinstance(raw, Mapping) else None
     if not isinstance(state, Mapping) or not state or not all(isinstance(v, Tensor) for v in state.values()):
         raise ValueError(f"{checkpoint}: expected an OpenPCDet checkpoint (a dict with 'model_state') or a "
