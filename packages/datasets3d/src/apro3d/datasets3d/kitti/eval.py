@@ -15,10 +15,10 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from .._io import open_temp_beside
 from .metric import MIN_OVERLAPS, evaluate
 
 __all__ = ["format_results", "main"]
@@ -47,7 +47,7 @@ def format_results(results: dict) -> str:
 def _write_json_atomic(path: Path, data: dict) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = open_temp_beside(path)
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, indent=2)
