@@ -345,18 +345,6 @@ def _on_main(fn: Callable[[], Any]) -> Any:
     return value
 
 
-def _trim_log(path: Path, last_step: int) -> None:
-    """Keep the log lines of steps up to the checkpoint's: a run killed after its last checkpoint
-    logged steps that the continued run trains again."""
-    log = path / "train_log.jsonl"
-    if not log.is_file():
-        return
-    lines = log.read_text().splitlines()
-    kept = [line for line in lines if line.strip() and json.loads(line).get("step", 0) <= last_step]
-    if len(kept) != len(lines):
-        write_text_atomic(log, "".join(line + "\n" for line in kept))
-
-
 def _prepare(plan: RunPlan, config: Path, *, root: str | None, budget: Sequence[str], overrides: Sequence[str],
              log: Callable[[str], None]):
     """Rank 0: the run's config (resolved, or the saved one of an interrupted run), its data and
@@ -410,6 +398,7 @@ def _run_one(plan: RunPlan, config: Path, *, experiment: str, root: str | None, 
              overrides: Sequence[str], bn_batches: int, log: Callable[[str], None]) -> dict[str, Any]:
     """Train (every rank, DDP under torchrun) and score (rank 0) one run; the record on rank 0, {}
     on the others."""
+    from .trainer import TrainingTerminated
     from .training import make_trainer
 
     path = plan.run_dir
@@ -417,14 +406,12 @@ def _run_one(plan: RunPlan, config: Path, *, experiment: str, root: str | None, 
     started = time.monotonic()
     trainer = make_trainer(cfg, path)
     if (path / "last.pt").is_file():
-        trainer.resume(path / "last.pt")
-        if _is_main():
-            _trim_log(path, trainer.global_step)
+        trainer.resume(path / "last.pt")  # cuts the log back to the checkpoint's step too
     summary = trainer.fit()
     train_seconds = time.monotonic() - started
-    if getattr(trainer, "_stop_requested", False):
+    if summary["terminated"]:
         # SIGTERM: the trainer checkpointed and returned; stop the whole experiment (--resume continues)
-        raise KeyboardInterrupt(f"terminated during {path}")
+        raise TrainingTerminated(f"during {path}")
     record = _on_main(lambda: _score(plan, config, cfg, trainer, summary, train_seconds,
                                      experiment=experiment, bn_batches=bn_batches))
     return record if _is_main() else {}

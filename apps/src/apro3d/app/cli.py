@@ -1,7 +1,8 @@
 """``apro3d`` — the command line: demo, train, ablate, eval, predict, visualize, convert.
 
 Every user error (missing folder, unknown config key, wrong checkpoint, malformed points file) ends
-in one line ``apro3d: error: ...`` on stderr and exit status 2.
+in one line ``apro3d: error: ...`` on stderr and exit status 2. ``train`` and ``ablate`` stopped by
+SIGTERM write their checkpoint and exit with 143 (128 + 15); Ctrl-C exits with 130.
 """
 
 from __future__ import annotations
@@ -27,15 +28,17 @@ def _write_json(path: Path, data) -> None:
 
 # --------------------------------------------------------------------------------------------------
 def cmd_train(args) -> int:
-    from .config import save_yaml
     from .experiment import load_config
+    from .trainer import TERMINATED_EXIT_CODE
     from .training import train
 
     cfg = load_config(args.config, args.set)
     out = Path(args.out or Path("out") / Path(args.config).stem)
-    out.mkdir(parents=True, exist_ok=True)
-    save_yaml(cfg, out / "config.yaml")
-    summary = train(cfg, out, resume=args.resume)
+    summary = train(cfg, out, resume=args.resume, overwrite=args.overwrite)
+    if summary["terminated"]:
+        print(f"apro3d: terminated (SIGTERM) after step {summary['global_step']}; checkpoint {out / 'last.pt'}; "
+              f"continue with --resume", file=sys.stderr)
+        return TERMINATED_EXIT_CODE
     print(f"trained {summary['global_step']} steps in {summary['seconds']:.0f} s; "
           f"checkpoint {out / 'last.pt'}, log {out / 'train_log.jsonl'}")
     return 0
@@ -205,7 +208,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train a config (works under torchrun for several GPUs/nodes)")
     p.add_argument("config")
     p.add_argument("--out")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    again.add_argument("--overwrite", action="store_true", help="OUT holds a previous run: delete its checkpoints, "
+                       "log and config first (other files stay)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     p.set_defaults(func=cmd_train)
 
@@ -253,6 +259,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from .checkpoint import CheckpointError
     from .config import ConfigError
+    from .trainer import TERMINATED_EXIT_CODE, TrainingTerminated
 
     try:
         return args.func(args)
@@ -260,6 +267,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"apro3d: error: {message}", file=sys.stderr)
         return 2
+    except TrainingTerminated as exc:
+        print(f"apro3d: terminated (SIGTERM){f': {exc}' if str(exc) else ''}; continue with --resume",
+              file=sys.stderr)
+        return TERMINATED_EXIT_CODE
     except KeyboardInterrupt:
         print("apro3d: interrupted", file=sys.stderr)
         return 130

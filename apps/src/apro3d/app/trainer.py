@@ -7,6 +7,14 @@ a per-process batch of B sees, step by step, the same samples as one process wit
 Per-sample randomness (augmentation) must come from the ``rng`` the dataset receives, seeded by
 (seed, epoch, index), so that resuming and multi-process runs draw identical augmentations; the
 model's own randomness (ROI sampling, dropout) uses torch's generator, whose state is checkpointed.
+
+Faults: ``last.pt`` and ``epoch_<k>.pt`` are written whole and fsynced; only the newest
+``keep_checkpoints`` epoch checkpoints stay (older ones are removed after a successful save); temporary
+files of a save that a kill interrupted are removed when the next trainer starts in the folder; on
+resume, ``train_log.jsonl`` is cut back to the checkpoint's step, and its ``time`` goes on from the
+checkpoint's, so that a run killed and resumed logs each step once, in order. SIGTERM finishes the
+current step, writes ``last.pt`` and returns with ``terminated`` set; ``apro3d train`` then exits with
+``TERMINATED_EXIT_CODE`` (128 + 15 = 143, what a shell reports for a process SIGTERM killed).
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import re
 import signal
 import sys
 import time
@@ -27,10 +36,28 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DistributedSampler
 
+from ._io import remove_stale_temps, write_text_atomic
 from .checkpoint import load_checkpoint, save_checkpoint
 from .optim import OptimConfig, build_optimizer
 
-__all__ = ["TrainConfig", "Trainer", "EpochDataset", "distributed_context", "finish_distributed"]
+__all__ = ["TrainConfig", "Trainer", "EpochDataset", "distributed_context", "finish_distributed",
+           "TrainingTerminated", "TERMINATED_EXIT_CODE", "RUN_FILES", "is_run_file"]
+
+#: the exit status of ``apro3d train`` / ``ablate`` stopped by SIGTERM after writing their checkpoint
+TERMINATED_EXIT_CODE = 128 + int(signal.SIGTERM)
+
+#: what a training run writes into its folder (``epoch_<k>.pt`` besides), and nothing else
+RUN_FILES = ("last.pt", "train_log.jsonl", "config.yaml")
+_EPOCH_CHECKPOINT = re.compile(r"^epoch_(\d+)\.pt$")
+
+
+def is_run_file(name: str) -> bool:
+    """Whether ``name`` is a file a training run writes into its folder."""
+    return name in RUN_FILES or _EPOCH_CHECKPOINT.match(name) is not None
+
+
+class TrainingTerminated(KeyboardInterrupt):
+    """Raised where a SIGTERM'd run must stop a larger job (an ablation) after its checkpoint."""
 
 
 @dataclass(frozen=True)
@@ -43,8 +70,11 @@ class TrainConfig:
     log_every: int = 1
     tensorboard: bool = False
     progress: bool = True
+    keep_checkpoints: int = 5  # newest epoch_<k>.pt kept besides last.pt (0: only last.pt)
 
     def __post_init__(self) -> None:
+        if type(self.keep_checkpoints) is not int or self.keep_checkpoints < 0:
+            raise ValueError(f"keep_checkpoints: expected an integer >= 0, got {self.keep_checkpoints!r}")
         if self.epochs < 1:
             raise ValueError(f"epochs: expected >= 1, got {self.epochs}")
         if self.batch_size < 1:
@@ -158,6 +188,10 @@ class Trainer:
         self.global_step = 0
         self._writer = None
         self._stop_requested = False
+        self._elapsed_before = 0.0  # seconds spent in fit() by this run before the current fit()
+        self._started: float | None = None  # when the current fit() began
+        if self.ctx.is_main:
+            remove_stale_temps(self.out_dir, is_run_file)
 
     # ----------------------------------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
@@ -171,8 +205,13 @@ class Trainer:
             "global_step": self.global_step,
             "total_steps": self.total_steps,
             "torch_rng": torch.get_rng_state(),
+            "elapsed_seconds": self._elapsed(),
             **self.extra_state,
         }
+
+    def _elapsed(self) -> float:
+        running = 0.0 if self._started is None else time.monotonic() - self._started
+        return self._elapsed_before + running
 
     def save(self, name: str = "last.pt") -> Path | None:
         if not self.ctx.is_main:
@@ -180,6 +219,35 @@ class Trainer:
         path = self.out_dir / name
         save_checkpoint(path, self.state())
         return path
+
+    def _remove_old_checkpoints(self) -> None:
+        """Keep the newest ``keep_checkpoints`` ``epoch_<k>.pt`` (called after a successful save)."""
+        if not self.ctx.is_main:
+            return
+        found = sorted((int(m.group(1)), p) for p in self.out_dir.glob("epoch_*.pt")
+                       if (m := _EPOCH_CHECKPOINT.match(p.name)))
+        for _, path in found[:max(len(found) - self.cfg.keep_checkpoints, 0)]:
+            path.unlink(missing_ok=True)
+
+    def _trim_log(self) -> float | None:
+        """Cut ``train_log.jsonl`` back to the resumed step: the killed process logged steps after its
+        last checkpoint, which this one trains again. Returns the ``time`` of the last kept record."""
+        log = self.out_dir / "train_log.jsonl"
+        if not log.is_file():
+            return None
+        lines = log.read_text().splitlines()
+        kept, last_time = [], None
+        for line in lines:
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line the kill cut short
+            if isinstance(record, dict) and record.get("step", 0) <= self.global_step:
+                kept.append(line)
+                last_time = record.get("time", last_time)
+        if kept != lines:
+            write_text_atomic(log, "".join(line + "\n" for line in kept))
+        return last_time
 
     def resume(self, path: str | os.PathLike) -> None:
         data = load_checkpoint(path, architecture=self.architecture)
@@ -192,6 +260,9 @@ class Trainer:
         self.epoch, self.step_in_epoch = data["epoch"], data["step_in_epoch"]
         self.global_step = data["global_step"]
         torch.set_rng_state(data["torch_rng"])
+        last_logged = self._trim_log() if self.ctx.is_main else None
+        # checkpoints written before elapsed_seconds existed: go on from the log's last time
+        self._elapsed_before = float(data.get("elapsed_seconds", last_logged or 0.0))
 
     # ----------------------------------------------------------------------------------------------
     def _log(self, record: dict[str, Any]) -> None:
@@ -230,7 +301,7 @@ class Trainer:
         previous = signal.getsignal(signal.SIGTERM)
         if self.ctx.is_main and previous is not None:
             signal.signal(signal.SIGTERM, self._on_sigterm)
-        start_time = time.monotonic()
+        start_time = self._started = time.monotonic()
         budget = None if self.cfg.max_minutes is None else self.cfg.max_minutes * 60.0
         stopped_early = False
         self.model.train()
@@ -257,7 +328,7 @@ class Trainer:
                     if self.global_step % self.cfg.log_every == 0:
                         self._log({"step": self.global_step, "epoch": self.epoch, **values,
                                    "grad_norm": float(grad_norm), "lr": self.optimizer.param_groups[0]["lr"],
-                                   "time": now - start_time})
+                                   "time": self._elapsed_before + now - start_time})
                     self._progress(values, self.step_in_epoch / max(now - tick, 1e-9))
                     out_of_time = budget is not None and now - start_time >= budget
                     if self._stop_requested or out_of_time or self.global_step >= self.total_steps:
@@ -269,17 +340,19 @@ class Trainer:
                 self.step_in_epoch = 0
                 self.save(f"epoch_{self.epoch}.pt")
                 self.save()
+                self._remove_old_checkpoints()
         except KeyboardInterrupt:
             self.save()
             raise
         finally:
+            self._elapsed_before, self._started = self._elapsed(), None
             if self.ctx.is_main and previous is not None:
                 signal.signal(signal.SIGTERM, previous)
             if self.cfg.progress and self.ctx.is_main:
                 print(file=sys.stderr)
         self.save()
         return {"global_step": self.global_step, "epoch": self.epoch, "stopped_early": stopped_early,
-                "seconds": time.monotonic() - start_time}
+                "terminated": self._stop_requested, "seconds": time.monotonic() - start_time}
 
     def _on_sigterm(self, signum, frame) -> None:
         self._stop_requested = True
