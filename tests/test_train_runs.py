@@ -139,8 +139,8 @@ def test_a_fresh_train_into_a_used_folder_is_refused_unless_overwrite(tiny_data,
 
     assert main(["train", str(CONFIG), "--out", str(run), "--overwrite", *_sets(tiny_data, "train.max_steps=1")]) == 0
     assert [r["step"] for r in _log(run)] == [1]  # the old run's log is gone, not appended to
-    assert sorted(p.name for p in run.iterdir()) == ["config.yaml", "epoch_1.pt", "last.pt", "notes.txt",
-                                                     "train_log.jsonl"]
+    # epoch_9.pt went with the old run (1 step of a 2-step epoch writes no epoch checkpoint)
+    assert sorted(p.name for p in run.iterdir()) == ["config.yaml", "last.pt", "notes.txt", "train_log.jsonl"]
     assert (run / "notes.txt").read_text() == "mine\n"
     assert "architecture: apro3d" in (run / "config.yaml").read_text()
 
