@@ -1,8 +1,8 @@
 """iou_bev / iou_3d / aligned variants / iou_2d against independent references.
 
-Oracles: shapely polygons in float64 (BEV), trimesh box meshes intersected as half-spaces with
-scipy (3D; trimesh's own boolean needs an engine we do not ship), plain-python loops (2D), and
-geometric properties checked with hypothesis.
+Oracles: the float64 references of ``apro3d.box_ops.testing`` (polygon clipping for BEV, times the
+z overlap for 3D, plain loops for 2D; themselves checked against shapely and trimesh half-spaces
+in test_testing.py), and geometric properties checked with hypothesis on its strategies.
 """
 
 from __future__ import annotations
@@ -11,119 +11,20 @@ import math
 
 import numpy as np
 import pytest
-import shapely
 import torch
-import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from scipy.optimize import linprog
-from scipy.spatial import ConvexHull, HalfspaceIntersection
 
 from apro3d.box_ops import _iou_cpu, iou_2d, iou_3d, iou_3d_aligned, iou_bev, iou_bev_aligned
+from apro3d.box_ops.testing import box_pairs, reference_iou_2d, reference_iou_3d, reference_iou_bev
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 TOL = {np.float64: 1e-6, np.float32: 1e-4}
 
 
 # ------------------------------------------------------------------------------------------------
-# references
+# helpers
 # ------------------------------------------------------------------------------------------------
-def shapely_polygon(box, origin) -> shapely.Polygon:
-    """Footprint as a shapely polygon, expressed relative to ``origin`` (a translation)."""
-    x, y, _, dx, dy, _, h = (float(v) for v in box[:7])
-    c, s = math.cos(h), math.sin(h)
-    pts = []
-    for lx, ly in ((dx / 2, dy / 2), (-dx / 2, dy / 2), (-dx / 2, -dy / 2), (dx / 2, -dy / 2)):
-        pts.append((x - origin[0] + c * lx - s * ly, y - origin[1] + s * lx + c * ly))
-    return shapely.Polygon(pts)
-
-
-def ref_iou_bev(a, b) -> np.ndarray:
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    out = np.zeros((len(a), len(b)))
-    for i, ba in enumerate(a):
-        pa = shapely_polygon(ba, ba[:2])
-        for j, bb in enumerate(b):
-            pb = shapely_polygon(bb, ba[:2])
-            inter = pa.intersection(pb).area
-            out[i, j] = inter / (pa.area + pb.area - inter)
-    return out
-
-
-def box_mesh(box) -> trimesh.Trimesh:
-    x, y, z, dx, dy, dz, h = (float(v) for v in box[:7])
-    transform = trimesh.transformations.rotation_matrix(h, (0, 0, 1))
-    transform[:3, 3] = (x, y, z)
-    return trimesh.creation.box(extents=(dx, dy, dz), transform=transform)
-
-
-def convex_intersection_volume(m1: trimesh.Trimesh, m2: trimesh.Trimesh) -> float:
-    """Volume of the intersection of two convex meshes: their face planes as half-spaces."""
-    planes = []
-    for m in (m1, m2):
-        for normal, origin in zip(m.facets_normal, m.facets_origin, strict=True):
-            planes.append(np.concatenate([normal, [-normal @ origin]]))
-    hs = np.array(planes)  # A x + b <= 0
-    norms = np.linalg.norm(hs[:, :3], axis=1)
-    # Chebyshev centre: the deepest interior point (max r with A x + r |A| <= -b).
-    res = linprog(c=[0, 0, 0, -1], A_ub=np.c_[hs[:, :3], norms], b_ub=-hs[:, 3],
-                  bounds=[(None, None)] * 3 + [(0, None)], method="highs")
-    if res.status != 0 or res.x[3] < 1e-7:
-        return 0.0
-    inter = HalfspaceIntersection(hs, res.x[:3])
-    return ConvexHull(inter.intersections).volume
-
-
-def ref_iou_3d(a, b) -> np.ndarray:
-    out = np.zeros((len(a), len(b)))
-    for i, ba in enumerate(a):
-        ma = box_mesh(ba)
-        for j, bb in enumerate(b):
-            mb = box_mesh(bb)
-            inter = convex_intersection_volume(ma, mb)
-            out[i, j] = inter / (ma.volume + mb.volume - inter)
-    return out
-
-
-def ref_iou_2d(a, b) -> np.ndarray:
-    out = np.zeros((len(a), len(b)))
-    for i, (ax1, ay1, ax2, ay2) in enumerate(np.asarray(a, dtype=np.float64).tolist()):
-        for j, (bx1, by1, bx2, by2) in enumerate(np.asarray(b, dtype=np.float64).tolist()):
-            w = max(0.0, min(ax2, bx2) - max(ax1, bx1))
-            h = max(0.0, min(ay2, by2) - max(ay1, by1))
-            inter = w * h
-            out[i, j] = inter / ((ax2 - ax1) * (ay2 - ay1) + (bx2 - bx1) * (by2 - by1) - inter)
-    return out
-
-
-# ------------------------------------------------------------------------------------------------
-# strategies and helpers
-# ------------------------------------------------------------------------------------------------
-sizes = st.floats(-2.0, math.log10(50.0)).map(lambda e: 10.0**e)  # 1 cm .. 50 m, log-uniform
-headings = st.floats(-2 * math.pi, 2 * math.pi)
-
-
-@st.composite
-def boxes_st(draw, near=None):
-    dx, dy, dz = draw(sizes), draw(sizes), draw(sizes)
-    if near is None:
-        x, y, z = draw(st.floats(-80, 80)), draw(st.floats(-80, 80)), draw(st.floats(-3, 3))
-    else:
-        # Centre within reach of ``near`` so that most pairs overlap.
-        reach = 0.5 * (max(near[3], near[4]) + max(dx, dy))
-        x = near[0] + draw(st.floats(-1, 1)) * reach
-        y = near[1] + draw(st.floats(-1, 1)) * reach
-        z = near[2] + draw(st.floats(-1, 1)) * 0.5 * (near[5] + dz)
-    return np.array([x, y, z, dx, dy, dz, draw(headings)])
-
-
-@st.composite
-def box_pairs(draw):
-    a = draw(boxes_st())
-    return a, draw(boxes_st(near=a))
-
-
 def as_kind(x, kind, dtype=np.float64):
     x = np.asarray(x, dtype=dtype)
     return torch.from_numpy(x) if kind == "torch" else x
@@ -143,11 +44,11 @@ def rng_scene(rng, n, spread=8.0, size_lo=0.5, size_hi=5.0):
 
 
 # ------------------------------------------------------------------------------------------------
-# BEV IoU against shapely
+# BEV IoU against the reference
 # ------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("kind", ["numpy", "torch"])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_iou_bev_matches_shapely_random_scene(kind, dtype):
+def test_iou_bev_matches_reference_random_scene(kind, dtype):
     rng = np.random.default_rng(0)
     a = rng_scene(rng, 40).astype(dtype)
     b = rng_scene(rng, 30).astype(dtype)
@@ -155,17 +56,17 @@ def test_iou_bev_matches_shapely_random_scene(kind, dtype):
     assert type(out) is (torch.Tensor if kind == "torch" else np.ndarray)
     assert out.shape == (40, 30)
     assert str(out.dtype).endswith(np.dtype(dtype).name)
-    ref = ref_iou_bev(a, b)  # from the same (possibly float32-rounded) values
+    ref = reference_iou_bev(a, b)  # from the same (possibly float32-rounded) values
     assert (ref > 0).mean() > 0.1  # the scene really overlaps
     np.testing.assert_allclose(to_np(out), ref, rtol=0, atol=TOL[dtype])
 
 
 @SETTINGS
 @given(pair=box_pairs(), dtype=st.sampled_from([np.float64, np.float32]))
-def test_iou_bev_matches_shapely_property(pair, dtype):
+def test_iou_bev_matches_reference_property(pair, dtype):
     a, b = (x.astype(dtype)[None] for x in pair)
-    np.testing.assert_allclose(iou_bev(a, b), ref_iou_bev(a, b), rtol=0, atol=TOL[dtype])
-    np.testing.assert_allclose(iou_bev_aligned(a, b), ref_iou_bev(a, b)[:, 0], rtol=0, atol=TOL[dtype])
+    np.testing.assert_allclose(iou_bev(a, b), reference_iou_bev(a, b), rtol=0, atol=TOL[dtype])
+    np.testing.assert_allclose(iou_bev_aligned(a, b), reference_iou_bev(a, b)[:, 0], rtol=0, atol=TOL[dtype])
 
 
 def _degenerate_pairs():
@@ -197,7 +98,7 @@ def _degenerate_pairs():
 def test_iou_bev_degenerate_cases(a, b, dtype):
     a = a.astype(dtype)[None]
     b = b.astype(dtype)[None]
-    ref = ref_iou_bev(a, b)
+    ref = reference_iou_bev(a, b)
     for x, y, r in ((a, b, ref), (b, a, ref.T)):
         np.testing.assert_allclose(iou_bev(x, y), r, rtol=0, atol=TOL[dtype])
         np.testing.assert_allclose(iou_bev_aligned(x, y), r[:, 0], rtol=0, atol=TOL[dtype])
@@ -225,13 +126,13 @@ def test_iou_bev_extra_columns_ignored():
 
 def test_iou_bev_pruned_kernels_equal_reference_on_dense_and_sparse_scenes():
     # The parallel kernel prunes by an x-sorted sweep, the serial one by bounding boxes: both must
-    # equal shapely on scenes from very dense to very sparse, with one huge box in the mix.
+    # equal the reference on scenes from very dense to very sparse, with one huge box in the mix.
     rng = np.random.default_rng(2)
     for spread in (2.0, 20.0, 200.0):
         a = rng_scene(rng, 60, spread=spread)
         b = rng_scene(rng, 50, spread=spread)
         b[0, 3:5] = 45.0
-        ref = ref_iou_bev(a, b)
+        ref = reference_iou_bev(a, b)
         for kernel in (_iou_cpu.iou_matrix, _iou_cpu.iou_matrix_serial):
             out = np.zeros((60, 50))
             kernel(a, b, out, False)
@@ -244,11 +145,7 @@ def test_iou_bev_large_call_uses_parallel_kernel_correctly():
     b = rng_scene(rng, 200, spread=30)
     assert a.shape[0] * b.shape[0] > 40_000  # above the serial cut-off
     out = iou_bev(a, b)
-    vec = shapely.polygons(np.stack([[shapely_polygon(x, (0, 0)).exterior.coords[:4]] for x in a])[:, 0])
-    vecb = shapely.polygons(np.stack([[shapely_polygon(x, (0, 0)).exterior.coords[:4]] for x in b])[:, 0])
-    inter = shapely.area(shapely.intersection(vec[:, None], vecb[None]))
-    ref = inter / (a[:, 3:4] * a[:, 4:5] + (b[:, 3] * b[:, 4])[None] - inter)
-    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out, reference_iou_bev(a, b), rtol=0, atol=1e-9)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -291,24 +188,18 @@ def test_iou_bev_heading_flip_by_pi(pair, sign):
 
 
 # ------------------------------------------------------------------------------------------------
-# 3D IoU against the trimesh + half-space reference
+# 3D IoU against the reference
 # ------------------------------------------------------------------------------------------------
-def test_reference_box_mesh_volume():
-    box = np.array([1, 2, 3, 4, 2, 1.5, 0.7])
-    assert box_mesh(box).volume == pytest.approx(12.0)
-    assert convex_intersection_volume(box_mesh(box), box_mesh(box)) == pytest.approx(12.0)
-
-
 @pytest.mark.parametrize("kind", ["numpy", "torch"])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_iou_3d_matches_mesh_reference(kind, dtype):
+def test_iou_3d_matches_reference(kind, dtype):
     rng = np.random.default_rng(4)
     a = rng_scene(rng, 10, spread=3).astype(dtype)
     b = rng_scene(rng, 8, spread=3).astype(dtype)
     b[0] = a[0]  # identical pair
     b[1] = a[1]
     b[1, 2] += a[1, 5] * 0.5  # half the height shifted
-    ref = ref_iou_3d(a, b)
+    ref = reference_iou_3d(a, b)
     assert (ref > 0).mean() > 0.2
     out = iou_3d(as_kind(a, kind, dtype), as_kind(b, kind, dtype))
     np.testing.assert_allclose(to_np(out), ref, rtol=0, atol=10 * TOL[dtype])
@@ -318,12 +209,9 @@ def test_iou_3d_matches_mesh_reference(kind, dtype):
 
 @settings(max_examples=25, deadline=None)
 @given(pair=box_pairs())
-def test_iou_3d_matches_mesh_reference_property(pair):
+def test_iou_3d_matches_reference_property(pair):
     a, b = pair[0][None], pair[1][None]
-    if min(a[0, 3:6].min(), b[0, 3:6].min()) / max(a[0, 3:6].max(), b[0, 3:6].max()) < 1e-3:
-        # the half-space solver's own tolerance is too coarse for 1 cm against 50 m
-        b[0, 3:6] = np.maximum(b[0, 3:6], 0.05 * a[0, 3:6].max())
-    np.testing.assert_allclose(iou_3d(a, b), ref_iou_3d(a, b), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(iou_3d(a, b), reference_iou_3d(a, b), rtol=0, atol=1e-6)
 
 
 def test_iou_3d_hand_computed():
@@ -361,7 +249,7 @@ def test_iou_2d_matches_loop(kind, dtype):
     b[8] = [10, 0, 20, 10]
     out = iou_2d(as_kind(a, kind, dtype), as_kind(b, kind, dtype))
     assert str(out.dtype).endswith(np.dtype(dtype).name)
-    np.testing.assert_allclose(to_np(out), ref_iou_2d(a, b), rtol=0, atol=TOL[dtype])
+    np.testing.assert_allclose(to_np(out), reference_iou_2d(a, b), rtol=0, atol=TOL[dtype])
     # no "+1 pixel": a 10 x 10 box and its half have IoU exactly 1/2
     assert iou_2d(np.array([[0.0, 0, 10, 10]]), np.array([[0.0, 0, 5, 10]]))[0, 0] == 0.5
 

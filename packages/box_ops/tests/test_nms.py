@@ -1,4 +1,5 @@
-"""nms_bev / multiclass_nms against brute-force greedy NMS over full IoU matrices."""
+"""nms_bev / multiclass_nms against the brute-force greedy NMS of ``apro3d.box_ops.testing`` over full
+IoU matrices (ours, and the float64 reference's)."""
 
 from __future__ import annotations
 
@@ -6,42 +7,20 @@ import math
 
 import numpy as np
 import pytest
-import shapely
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from apro3d.box_ops import iou_bev, multiclass_nms, nms_bev
+from apro3d.box_ops.testing import boxes as box_strategy
+from apro3d.box_ops.testing import reference_iou_bev, reference_multiclass_nms, reference_nms
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-def shapely_iou_matrix(boxes) -> np.ndarray:
-    b = np.asarray(boxes, dtype=np.float64)
-    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-    lx = np.array([1, -1, -1, 1])[None] * b[:, 3:4] / 2
-    ly = np.array([1, 1, -1, -1])[None] * b[:, 4:5] / 2
-    x = b[:, :1] + c[:, None] * lx - s[:, None] * ly
-    y = b[:, 1:2] + s[:, None] * lx + c[:, None] * ly
-    polys = shapely.polygons(np.stack([x, y], axis=-1))
-    inter = shapely.area(shapely.intersection(polys[:, None], polys[None]))
-    area = b[:, 3] * b[:, 4]
-    return inter / (area[:, None] + area[None] - inter)
-
-
 def brute_nms(iou: np.ndarray, scores, thr, pre=None, post=None) -> np.ndarray:
     """Textbook greedy NMS over a full IoU matrix, scores descending, ties by lower index."""
-    scores = np.asarray(scores, dtype=np.float64)
-    order = sorted(range(len(scores)), key=lambda i: (-scores[i], i))
-    if pre is not None:
-        order = order[:pre]
-    keep: list[int] = []
-    for i in order:
-        if post is not None and len(keep) >= post:
-            break
-        if all(iou[k, i] <= thr for k in keep):
-            keep.append(i)
-    return np.array(keep, dtype=np.int64)
+    return reference_nms(np.zeros((len(scores), 7)), scores, thr, pre, post, iou=iou)
 
 
 def scene(rng, n, spread=10.0, n_clusters=6):
@@ -66,10 +45,11 @@ def to_np(x):
 
 @st.composite
 def nms_problems(draw):
-    seed = draw(st.integers(0, 2**32 - 1))
-    n = draw(st.integers(0, 60))
-    rng = np.random.default_rng(seed)
-    boxes = scene(rng, n, spread=draw(st.floats(0.5, 15.0)), n_clusters=draw(st.integers(1, 5)))
+    layout = draw(st.sampled_from(["clustered", "scattered"]))
+    boxes = draw(box_strategy(count=(0, 60), layout=layout, size=(1.3, 4.6), centre=(-15.0, 15.0),
+                              z=(-0.5, 0.5), degenerate=True))
+    n = len(boxes)
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     # coarse scores make ties common
     scores = rng.integers(0, draw(st.integers(1, 20)), n).astype(np.float64)
     thr = draw(st.sampled_from([0.0, 0.1, 0.3, 0.5, 0.7, 0.8, 1.0]) | st.floats(0, 1))
@@ -87,10 +67,10 @@ def test_nms_equals_brute_force(problem, kind):
     assert str(kept.dtype).endswith("int64")
     ref = brute_nms(iou_bev(boxes, boxes), scores, thr, pre, post)
     np.testing.assert_array_equal(to_np(kept), ref)
-    # the independent (shapely) matrix agrees except for IoUs within rounding of the threshold
-    sh = shapely_iou_matrix(boxes) if len(boxes) else np.zeros((0, 0))
+    # the independent (float64 reference) matrix agrees except for IoUs within rounding of the threshold
+    sh = reference_iou_bev(boxes, boxes)
     if not np.any(np.abs(sh - thr) < 1e-9):
-        np.testing.assert_array_equal(to_np(kept), brute_nms(sh, scores, thr, pre, post))
+        np.testing.assert_array_equal(to_np(kept), reference_nms(boxes, scores, thr, pre, post, iou=sh))
 
 
 @SETTINGS
@@ -99,7 +79,7 @@ def test_nms_kept_boxes_do_not_overlap_above_threshold(problem):
     boxes, scores, thr, pre, post = problem
     kept = nms_bev(boxes, scores, thr, pre_max_size=pre, post_max_size=post)
     if len(kept) > 1:
-        iou = shapely_iou_matrix(boxes[kept])
+        iou = reference_iou_bev(boxes[kept], boxes[kept])
         np.fill_diagonal(iou, 0)
         assert iou.max() <= thr + 1e-9
     # kept in descending score, ties by lower index
@@ -201,14 +181,7 @@ def test_nms_bad_input_raises(kwargs, match):
 # multiclass
 # ------------------------------------------------------------------------------------------------
 def brute_multiclass(boxes, scores, labels, thr, pre=None, post=None, score_thr=None):
-    iou = iou_bev(boxes, boxes)
-    keep = []
-    for cls in np.unique(labels):
-        idx = np.nonzero((labels == cls) & ((scores >= score_thr) if score_thr is not None else True))[0]
-        t = thr if np.isscalar(thr) else thr[cls]
-        kept_local = brute_nms(iou[np.ix_(idx, idx)], scores[idx], t, pre, post)
-        keep.extend(idx[kept_local].tolist())
-    return np.array(sorted(keep, key=lambda i: (-scores[i], i)), dtype=np.int64)
+    return reference_multiclass_nms(boxes, scores, labels, thr, pre, post, score_thr, iou=iou_bev(boxes, boxes))
 
 
 @SETTINGS

@@ -1,4 +1,5 @@
-"""point_ops against brute-force numpy references, hypothesis properties and gradient checks.
+"""point_ops against the brute-force numpy references of ``apro3d.box_ops.testing``, hypothesis
+properties and gradient checks.
 
 The references compute every squared distance in float64 as ``dx*dx + dy*dy + dz*dz`` (the
 documented formula), so integer outputs (indices, counts) must match exactly, ties included.
@@ -18,54 +19,14 @@ from hypothesis.extra import numpy as hnp
 
 from apro3d import box_ops
 from apro3d.box_ops import ball_query, farthest_point_sample, group_points, three_interpolate, three_nn
-
-# ------------------------------------------------------------------------------------------------
-# references
-# ------------------------------------------------------------------------------------------------
-
-
-def sq_dist(points: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """(N,) float64 squared distances of points (N, 3) to p (3,)."""
-    q = np.asarray(points, dtype=np.float64) - np.asarray(p, dtype=np.float64)
-    return q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
-
-
-def fps_reference(xyz: np.ndarray, s: int) -> np.ndarray:
-    """The textbook greedy loop: min-distance to the picks so far, argmax (first index on ties)."""
-    dist = np.full(len(xyz), np.inf)
-    out = np.empty(s, dtype=np.int64)
-    pick = 0
-    for t in range(s):
-        out[t] = pick
-        dist = np.minimum(dist, sq_dist(xyz, xyz[pick]))
-        pick = int(np.argmax(dist))
-    return out
-
-
-def ball_reference(xyz: np.ndarray, centers: np.ndarray, radius: float, k: int):
-    idx = np.zeros((len(centers), k), dtype=np.int64)
-    count = np.zeros(len(centers), dtype=np.int64)
-    for q, c in enumerate(centers):
-        hits = np.nonzero(sq_dist(xyz, c) < np.float64(radius) ** 2)[0][:k]
-        count[q] = len(hits)
-        if len(hits):
-            idx[q, :] = hits[0]
-            idx[q, : len(hits)] = hits
-    return idx, count
-
-
-def three_nn_reference(unknown: np.ndarray, known: np.ndarray):
-    d2 = np.stack([sq_dist(known, u) for u in unknown]) if len(unknown) else np.zeros((0, len(known)))
-    order = np.argsort(d2, axis=1, kind="stable")[:, :3]  # stable: equal distances by index
-    return np.sqrt(np.take_along_axis(d2, order, axis=1)).astype(unknown.dtype), order
-
-
-def batch(fn, *arrays):
-    """Apply a per-frame reference to every frame of batched inputs and stack the results."""
-    outs = [fn(*(a[b] for a in arrays)) for b in range(arrays[0].shape[0])]
-    if isinstance(outs[0], tuple):
-        return tuple(np.stack(parts) for parts in zip(*outs, strict=True))
-    return np.stack(outs)
+from apro3d.box_ops.testing import (
+    reference_ball_query,
+    reference_farthest_point_sample,
+    reference_group_points,
+    reference_squared_distances,
+    reference_three_interpolate,
+    reference_three_nn,
+)
 
 
 def kitti_points(kitti_samples: Path, frame: str, n: int, seed: int = 0) -> np.ndarray:
@@ -87,7 +48,7 @@ def test_fps_matches_reference(dtype, n, s):
     xyz = rng.normal(size=(3, n, 3)).astype(dtype) * np.array([20, 20, 1], dtype=dtype)
     got = farthest_point_sample(xyz, s)
     assert got.dtype == np.int64 and got.shape == (3, s)
-    np.testing.assert_array_equal(got, batch(lambda x: fps_reference(x, s), xyz))
+    np.testing.assert_array_equal(got, reference_farthest_point_sample(xyz, s))
 
 
 def test_fps_ties_and_duplicates():
@@ -97,7 +58,7 @@ def test_fps_ties_and_duplicates():
     xyz = np.concatenate([g, g, g])[rng.permutation(3 * len(g))].astype(np.float32)[None]
     for s in (10, len(g), len(g) + 5, 3 * len(g)):
         got = farthest_point_sample(xyz, s)[0]
-        np.testing.assert_array_equal(got, fps_reference(xyz[0], s))
+        np.testing.assert_array_equal(got, reference_farthest_point_sample(xyz, s)[0])
     # the first len(g) picks are distinct locations; after that every point is at distance 0
     picks = farthest_point_sample(xyz, 3 * len(g))[0]
     assert len({tuple(p) for p in xyz[0, picks[: len(g)]]}) == len(g)
@@ -110,7 +71,7 @@ def test_fps_ties_and_duplicates():
 def test_fps_real_kitti_frame(kitti_samples):
     xyz = np.stack([kitti_points(kitti_samples, "000008", 8192), kitti_points(kitti_samples, "000002", 8192)])
     got = farthest_point_sample(xyz, 1024)
-    np.testing.assert_array_equal(got, batch(lambda x: fps_reference(x, 1024), xyz))
+    np.testing.assert_array_equal(got, reference_farthest_point_sample(xyz, 1024))
 
 
 def test_fps_one_thread_equals_all_threads():
@@ -139,7 +100,7 @@ def test_fps_property_greedy_maximin(points, s):
     for t in range(1, s):
         # each pick has the largest min-distance to the earlier picks, and the lowest index among
         # points that reach it
-        mind = np.min(np.stack([sq_dist(points, points[p]) for p in picks[:t]]), axis=0)
+        mind = np.min(np.stack([reference_squared_distances(points, points[p]) for p in picks[:t]]), axis=0)
         assert mind[picks[t]] == mind.max()
         assert picks[t] == np.flatnonzero(mind == mind.max())[0]
 
@@ -156,7 +117,7 @@ def test_fps_edge_sizes_and_kinds():
     # strided tensors (a column slice) are accepted
     wide = torch.rand(1, 30, 5)
     np.testing.assert_array_equal(farthest_point_sample(wide[..., :3], 9).numpy(),
-                                  fps_reference(wide[0, :, :3].numpy(), 9)[None])
+                                  reference_farthest_point_sample(wide[..., :3], 9))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -176,7 +137,7 @@ def test_ball_query_matches_reference(dtype, radius, k):
     idx, count = ball_query(xyz, centers, radius, k)
     assert idx.dtype == np.int64 and count.dtype == np.int64
     assert idx.shape == (2, 100, k) and count.shape == (2, 100)
-    ref_idx, ref_count = batch(lambda x, c: ball_reference(x, c, radius, k), xyz, centers)
+    ref_idx, ref_count = reference_ball_query(xyz, centers, radius, k)
     np.testing.assert_array_equal(count, ref_count)
     np.testing.assert_array_equal(idx, ref_idx)
 
@@ -187,10 +148,10 @@ def test_ball_query_boundary_is_strict_and_duplicates_kept():
     xyz = np.concatenate([g, g]).astype(np.float32)[None]  # every point twice
     idx, count = ball_query(xyz, xyz, 1.0, 8)
     np.testing.assert_array_equal(count[0], np.full(len(xyz[0]), 2))  # itself and its duplicate
-    ref = ball_reference(xyz[0], xyz[0], 1.0, 8)
-    np.testing.assert_array_equal(idx[0], ref[0])
+    ref_idx, _ = reference_ball_query(xyz, xyz, 1.0, 8)
+    np.testing.assert_array_equal(idx[0], ref_idx[0])
     idx, count = ball_query(xyz, xyz, 1.0001, 64)
-    np.testing.assert_array_equal(idx[0], ball_reference(xyz[0], xyz[0], 1.0001, 64)[0])
+    np.testing.assert_array_equal(idx[0], reference_ball_query(xyz, xyz, 1.0001, 64)[0][0])
     assert count[0, 0] == 2 * 4  # the corner has 3 neighbours, each twice, plus itself twice
 
 
@@ -199,7 +160,7 @@ def test_ball_query_real_kitti_frame(kitti_samples):
     centers = xyz[:, farthest_point_sample(xyz, 512)[0]]
     for radius, k in ((0.1, 16), (0.5, 32), (2.0, 32), (4.0, 64)):
         idx, count = ball_query(xyz, centers, radius, k)
-        ref_idx, ref_count = ball_reference(xyz[0], centers[0], radius, k)
+        ref_idx, ref_count = (r[0] for r in reference_ball_query(xyz, centers, radius, k))
         np.testing.assert_array_equal(count[0], ref_count)
         np.testing.assert_array_equal(idx[0], ref_idx)
 
@@ -213,7 +174,7 @@ def test_ball_query_property(points, n_centers, radius, k):
     idx, count = ball_query(points[None], centers[None], radius, k)
     idx, count = idx[0], count[0]
     for q in range(len(centers)):
-        d2 = sq_dist(points, centers[q])
+        d2 = reference_squared_distances(points, centers[q])
         inside = np.flatnonzero(d2 < radius ** 2)
         c = count[q]
         assert c == min(len(inside), k)
@@ -250,11 +211,11 @@ def test_frame_parallel_and_query_parallel_kernels_agree():
         count = np.full((3, centers.shape[1]), -7, np.int64)
         kernel(xyz, centers, 0.8, 8, idx, count)
         outs.append((idx, count))
-    ref = batch(lambda x, c: ball_reference(x, c, 0.8, 8), xyz, centers)
+    ref = reference_ball_query(xyz, centers, 0.8, 8)
     for idx, count in outs:
         np.testing.assert_array_equal(idx, ref[0])
         np.testing.assert_array_equal(count, ref[1])
-    ref = batch(three_nn_reference, xyz, centers)
+    ref = reference_three_nn(xyz, centers)
     for kernel in (cpu.three_nn, cpu.three_nn_frames):
         dist = np.full((3, 1000, 3), np.nan)
         idx = np.full((3, 1000, 3), -7, np.int64)
@@ -276,10 +237,7 @@ def test_group_points_matches_gather(dtype, index_dtype):
     idx = rng.integers(0, 30, (2, 7, 4)).astype(index_dtype)
     got = group_points(f, idx)
     assert got.dtype == dtype and got.shape == (2, 5, 7, 4)
-    for b in range(2):
-        for s in range(7):
-            for k in range(4):
-                np.testing.assert_array_equal(got[b, :, s, k], f[b, :, idx[b, s, k]])
+    np.testing.assert_array_equal(got, reference_group_points(f, idx))
     ft = torch.from_numpy(f)
     got_t = group_points(ft, torch.from_numpy(idx))
     assert isinstance(got_t, torch.Tensor) and got_t.dtype == ft.dtype
@@ -321,7 +279,7 @@ def test_three_nn_matches_reference(dtype, n, m):
     known = rng.uniform(-20, 20, (2, m, 3)).astype(dtype)
     dist, idx = three_nn(unknown, known)
     assert dist.dtype == dtype and idx.dtype == np.int64 and dist.shape == idx.shape == (2, n, 3)
-    ref_dist, ref_idx = batch(three_nn_reference, unknown, known)
+    ref_dist, ref_idx = reference_three_nn(unknown, known)
     np.testing.assert_array_equal(idx, ref_idx)
     np.testing.assert_array_equal(dist, ref_dist)
 
@@ -346,7 +304,7 @@ def test_three_nn_degenerate_layouts(layout):
         known = np.concatenate([rng.normal(0, 0.05, (1, 50, 3)), rng.normal(30, 0.05, (1, 10, 3))], axis=1)
         unknown = rng.uniform(-5, 35, (1, 200, 3))
     dist, idx = three_nn(unknown, known)
-    ref_dist, ref_idx = three_nn_reference(unknown[0], known[0])
+    ref_dist, ref_idx = (r[0] for r in reference_three_nn(unknown, known))
     np.testing.assert_array_equal(idx[0], ref_idx)
     np.testing.assert_array_equal(dist[0], ref_dist)
 
@@ -356,14 +314,14 @@ def test_three_nn_ties_duplicates_and_real_frame(kitti_samples):
     known = np.concatenate([g, g]).astype(np.float64)[None]  # duplicates: distance-0 ties
     unknown = (np.concatenate([g, g + 0.5]).astype(np.float64))[None]  # lattice centres: 8-way ties
     dist, idx = three_nn(unknown, known)
-    ref_dist, ref_idx = three_nn_reference(unknown[0], known[0])
+    ref_dist, ref_idx = (r[0] for r in reference_three_nn(unknown, known))
     np.testing.assert_array_equal(idx[0], ref_idx)
     np.testing.assert_array_equal(dist[0], ref_dist)
     assert (idx[0, : len(g), :2] == np.stack([np.arange(len(g)), np.arange(len(g)) + len(g)], 1)).all()
     pts = kitti_points(kitti_samples, "000008", 4096)[None]
     known = pts[:, farthest_point_sample(pts, 256)[0]]
     dist, idx = three_nn(pts, known)
-    ref_dist, ref_idx = three_nn_reference(pts[0], known[0])
+    ref_dist, ref_idx = (r[0] for r in reference_three_nn(pts, known))
     np.testing.assert_array_equal(idx[0], ref_idx)
     np.testing.assert_array_equal(dist[0], ref_dist)
 
@@ -379,7 +337,7 @@ def test_three_nn_property(known, unknown):
     assert (np.diff(dist, axis=1) >= 0).all()            # ascending
     assert (idx[:, 0] != idx[:, 1]).all() and (idx[:, 1] != idx[:, 2]).all() and (idx[:, 0] != idx[:, 2]).all()
     for i, u in enumerate(unknown):
-        d = np.sqrt(sq_dist(known, u))
+        d = np.sqrt(reference_squared_distances(known, u))
         np.testing.assert_array_equal(dist[i], d[idx[i]])  # the distances of the returned points
         assert (np.sort(d)[:3] == dist[i]).all()          # and they are the three smallest
 
@@ -421,8 +379,7 @@ def test_three_interpolate_matches_reference_and_constants(dtype):
     f = rng.normal(size=(2, 6, 30)).astype(dtype)
     got = three_interpolate(f, idx, w)
     assert got.shape == (2, 6, 200) and got.dtype == dtype
-    gathered = [np.take_along_axis(f, idx[:, None, :, j], axis=2) for j in range(3)]  # (B, C, n)
-    ref = w[:, None, :, 0] * gathered[0] + w[:, None, :, 1] * gathered[1] + w[:, None, :, 2] * gathered[2]
+    ref = reference_three_interpolate(f, idx, w)
     np.testing.assert_allclose(got, ref, rtol=1e-6 if dtype == np.float32 else 1e-13, atol=1e-6)
     # constant features are reproduced by normalised weights
     const = np.broadcast_to(np.arange(6, dtype=dtype)[None, :, None], (2, 6, 30)).copy()
@@ -470,14 +427,14 @@ def test_three_nn_and_interpolate_empty():
 def test_extreme_scales(scale):
     rng = np.random.default_rng(4)
     xyz = rng.normal(size=(1, 300, 3)) * scale
-    np.testing.assert_array_equal(farthest_point_sample(xyz, 50)[0], fps_reference(xyz[0], 50))
+    np.testing.assert_array_equal(farthest_point_sample(xyz, 50)[0], reference_farthest_point_sample(xyz, 50)[0])
     idx, count = ball_query(xyz, xyz[:, :40], 0.7 * scale, 8)
-    ref_idx, ref_count = ball_reference(xyz[0], xyz[0, :40], 0.7 * scale, 8)
+    ref_idx, ref_count = (r[0] for r in reference_ball_query(xyz, xyz[:, :40], 0.7 * scale, 8))
     np.testing.assert_array_equal(idx[0], ref_idx)
     np.testing.assert_array_equal(count[0], ref_count)
     assert 1 <= count.min() and count.max() == 8
     dist, nn = three_nn(xyz, xyz[:, :40])
-    np.testing.assert_array_equal(nn[0], three_nn_reference(xyz[0], xyz[0, :40])[1])
+    np.testing.assert_array_equal(nn[0], reference_three_nn(xyz, xyz[:, :40])[1][0])
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""points_in_boxes / points_in_boxes_mask against a brute-force check in each box's frame."""
+"""points_in_boxes / points_in_boxes_mask against the brute-force check in each box's frame of
+``apro3d.box_ops.testing`` (itself checked against trimesh face planes in test_testing.py)."""
 
 from __future__ import annotations
 
@@ -9,31 +10,10 @@ import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from apro3d.box_ops import enlarge, points_in_boxes, points_in_boxes_mask
-
-
-def brute_force_mask(points: np.ndarray, boxes: np.ndarray, extra=0.0) -> np.ndarray:
-    """(P, M) containment, one box at a time, in float64: rotate into the box frame and compare
-    |local| with the half sizes (faces inclusive)."""
-    pts = np.asarray(points, dtype=np.float64)[:, :3]
-    out = np.zeros((pts.shape[0], boxes.shape[0]), dtype=bool)
-    ext = np.broadcast_to(np.asarray(extra, dtype=np.float64), (3,))
-    for j, b in enumerate(np.asarray(boxes, dtype=np.float64)):
-        c, s = np.cos(b[6]), np.sin(b[6])
-        d = pts - b[:3]
-        lx = d[:, 0] * c + d[:, 1] * s
-        ly = d[:, 1] * c - d[:, 0] * s
-        half = (b[3:6] + ext) / 2
-        out[:, j] = (np.abs(lx) <= half[0]) & (np.abs(ly) <= half[1]) & (np.abs(d[:, 2]) <= half[2])
-    return out
-
-
-def first_index(mask: np.ndarray) -> np.ndarray:
-    if mask.shape[1] == 0:
-        return np.full(mask.shape[0], -1, dtype=np.int64)
-    return np.where(mask.any(axis=1), mask.argmax(axis=1), -1).astype(np.int64)
+from apro3d.box_ops.testing import boxes as box_strategy
+from apro3d.box_ops.testing import reference_points_in_boxes, reference_points_in_boxes_mask, scenes
 
 
 def random_scene(rng: np.random.Generator, n_boxes: int, n_points: int, dtype=np.float64):
@@ -63,7 +43,7 @@ def test_random_scenes_equal_brute_force(dtype, kind):
     # 40000 points take the multi-threaded path (16384 and more), the others the calling thread's
     for n_boxes, n_points in [(1, 500), (13, 3000), (64, 4000), (64, 40000)]:
         points, boxes = random_scene(rng, n_boxes, n_points, dtype)
-        ref = brute_force_mask(points, boxes)
+        ref = reference_points_in_boxes_mask(points, boxes)
         assert 0 < ref.sum() < ref.size  # the scene exercises both outcomes
         p, b = (points, boxes) if kind == "numpy" else (torch.from_numpy(points), torch.from_numpy(boxes))
         idx, mask = points_in_boxes(p, b), points_in_boxes_mask(p, b)
@@ -74,19 +54,18 @@ def test_random_scenes_equal_brute_force(dtype, kind):
         else:
             assert idx.dtype == np.int64 and mask.dtype == np.bool_
         np.testing.assert_array_equal(mask, ref)
-        np.testing.assert_array_equal(idx, first_index(ref))
+        np.testing.assert_array_equal(idx, reference_points_in_boxes(points, boxes))
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n_boxes=st.integers(0, 20), n_points=st.integers(0, 300),
-       scale=st.sampled_from([0.01, 1.0, 50.0]))
-def test_property_equals_brute_force(seed, n_boxes, n_points, scale):
-    rng = np.random.default_rng(seed)
-    points, boxes = random_scene(rng, n_boxes, n_points)
-    boxes[:, 3:6] *= scale  # 1 cm boxes to 50 m boxes, in one grid
-    ref = brute_force_mask(points, boxes)
+@given(scene=scenes(boxes=box_strategy(count=(0, 20), size=(0.01, 50.0), centre=(-20.0, 40.0), z=(-2.0, 0.0),
+                                       layout="clustered", degenerate=True), points=(0, 300)))
+def test_property_equals_brute_force(scene):
+    # 1 cm boxes to 50 m boxes in one grid; points on faces, edges and corners
+    points, boxes = scene
+    ref = reference_points_in_boxes_mask(points, boxes)
     np.testing.assert_array_equal(points_in_boxes_mask(points, boxes), ref)
-    np.testing.assert_array_equal(points_in_boxes(points, boxes), first_index(ref))
+    np.testing.assert_array_equal(points_in_boxes(points, boxes), reference_points_in_boxes(points, boxes))
 
 
 def face_scene(extra=(0.0, 0.0, 0.0)):
@@ -119,7 +98,7 @@ def face_scene(extra=(0.0, 0.0, 0.0)):
 @pytest.mark.parametrize("extra", [0.0, 0.5, (0.5, 0.25, 1.0)])
 def test_points_on_faces_are_inside(kind, extra):
     points, boxes, inside = face_scene(extra)
-    ref = brute_force_mask(points, boxes, extra)
+    ref = reference_points_in_boxes_mask(points, boxes, extra)
     assert (ref.any(axis=1) == inside).all()  # the oracle agrees with the construction
     p, b = (points, boxes) if kind == "numpy" else (torch.from_numpy(points), torch.from_numpy(boxes))
     mask = np.asarray(points_in_boxes_mask(p, b, extra=extra))
@@ -132,10 +111,10 @@ def test_extra_is_added_to_the_size(extra):
     rng = np.random.default_rng(3)
     points, boxes = random_scene(rng, 10, 2000)
     grown = enlarge(boxes, np.broadcast_to(np.asarray(extra, dtype=np.float64), (3,)).copy())
-    ref = brute_force_mask(points, grown)
+    ref = reference_points_in_boxes_mask(points, grown)
     np.testing.assert_array_equal(points_in_boxes_mask(points, boxes, extra=extra), ref)
-    np.testing.assert_array_equal(points_in_boxes(points, boxes, extra=extra), first_index(ref))
-    assert ref.sum() > brute_force_mask(points, boxes).sum()
+    np.testing.assert_array_equal(points_in_boxes(points, boxes, extra=extra), reference_points_in_boxes(points, grown))
+    assert ref.sum() > reference_points_in_boxes_mask(points, boxes).sum()
 
 
 def test_overlapping_boxes_lowest_index_wins():
@@ -143,9 +122,9 @@ def test_overlapping_boxes_lowest_index_wins():
     points = np.array([[0.0, 0, 0], [1.9, 0, 0], [2.4, 0.1, 0], [9, 9, 9]])
     idx = points_in_boxes(points, boxes[::-1].copy())
     mask = points_in_boxes_mask(points, boxes[::-1].copy())
-    ref = brute_force_mask(points, boxes[::-1])
+    ref = reference_points_in_boxes_mask(points, boxes[::-1])
     np.testing.assert_array_equal(mask, ref)
-    assert idx.tolist() == first_index(ref).tolist()
+    assert idx.tolist() == reference_points_in_boxes(points, boxes[::-1]).tolist()
     assert idx[0] == 0 and idx[3] == -1  # the centre lies in all three boxes
 
 
@@ -156,10 +135,10 @@ def test_far_apart_tiny_boxes():
     boxes = np.column_stack([centres, np.full((50, 3), 0.01), rng.uniform(-3, 3, 50)])
     points = np.concatenate([centres + rng.uniform(-0.006, 0.006, (50, 3)),
                              rng.uniform(-5000, 5000, (500, 3))])
-    ref = brute_force_mask(points, boxes)
+    ref = reference_points_in_boxes_mask(points, boxes)
     assert ref.sum() >= 10
     np.testing.assert_array_equal(points_in_boxes_mask(points, boxes), ref)
-    np.testing.assert_array_equal(points_in_boxes(points, boxes), first_index(ref))
+    np.testing.assert_array_equal(points_in_boxes(points, boxes), reference_points_in_boxes(points, boxes))
 
 
 def test_strided_points_and_mixed_dtypes():
@@ -167,7 +146,7 @@ def test_strided_points_and_mixed_dtypes():
     points, boxes = random_scene(rng, 8, 1000, np.float32)
     view = points[:, [3, 0, 1, 2]][:, 1:]  # a non-contiguous view
     assert not view.flags.c_contiguous
-    ref = brute_force_mask(points, boxes.astype(np.float64))
+    ref = reference_points_in_boxes_mask(points, boxes.astype(np.float64))
     np.testing.assert_array_equal(points_in_boxes_mask(view, boxes.astype(np.float64)), ref)
 
 
@@ -219,7 +198,7 @@ def test_cuda_tensors_equal_cpu(dtype):
     idx = points_in_boxes(p.cuda(), b.cuda(), extra=0.2)
     mask = points_in_boxes_mask(p.cuda(), b.cuda(), extra=0.2)
     assert idx.is_cuda and idx.dtype == torch.int64 and mask.is_cuda and mask.dtype == torch.bool
-    ref = brute_force_mask(p.double().numpy(), b.double().numpy(), extra=0.2)
+    ref = reference_points_in_boxes_mask(p.double().numpy(), b.double().numpy(), extra=0.2)
     # cos/sin come from torch on the GPU and numpy in the oracle: allow boundary ulps to differ
     assert (mask.cpu().numpy() != ref).sum() <= 2
     agree = (idx.cpu() == points_in_boxes(p, b, extra=0.2)).float().mean().item()
@@ -247,6 +226,6 @@ def test_mixed_tiny_and_huge_boxes():
     boxes = np.concatenate([tiny, huge])[rng.permutation(100)]
     points = np.concatenate([tiny[:, :3] + rng.uniform(-0.01, 0.01, (60, 3)),
                              rng.uniform(-60, 60, (3000, 3))])
-    ref = brute_force_mask(points, boxes)
+    ref = reference_points_in_boxes_mask(points, boxes)
     np.testing.assert_array_equal(points_in_boxes_mask(points, boxes), ref)
-    np.testing.assert_array_equal(points_in_boxes(points, boxes), first_index(ref))
+    np.testing.assert_array_equal(points_in_boxes(points, boxes), reference_points_in_boxes(points, boxes))

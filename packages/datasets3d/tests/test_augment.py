@@ -8,6 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from apro3d.box_ops import iou_bev, points_in_boxes, points_in_boxes_mask
+from apro3d.box_ops.testing import DEGENERATE_CASES, reference_face_distance, reference_points_in_boxes_mask, scenes
+from apro3d.box_ops.testing import boxes as box_strategy
 from apro3d.datasets3d.augment import (
     Compose,
     GTDatabase,
@@ -23,41 +25,27 @@ from apro3d.datasets3d.kitti import KittiDataset
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 
 
-def _inside_brute_force(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(P, M) containment and (P, M) distance to the nearest face, in float64, by rotating each point
-    into each box's frame."""
-    p = points[:, None, :3].astype(np.float64) - boxes[None, :, :3].astype(np.float64)
-    c, s = np.cos(boxes[:, 6].astype(np.float64)), np.sin(boxes[:, 6].astype(np.float64))
-    lx = p[..., 0] * c + p[..., 1] * s
-    ly = -p[..., 0] * s + p[..., 1] * c
-    half = boxes[None, :, 3:6].astype(np.float64) / 2
-    d = np.stack([np.abs(lx), np.abs(ly), np.abs(p[..., 2])], axis=-1) - half
-    return np.all(d <= 0, axis=-1), np.min(np.abs(d), axis=-1)
+# float32 frames far from the origin would round points across faces by more than the margin below
+NEAR_CASES = [c for c in DEGENERATE_CASES if c not in ("outlier", "huge_offset")]
 
 
 @st.composite
 def frames(draw):
-    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
-    m = draw(st.integers(0, 6))
-    boxes = np.c_[rng.uniform(-40, 40, (m, 2)), rng.uniform(-2, 1, m), rng.uniform(0.5, 5, (m, 3)),
-                  rng.uniform(-np.pi, np.pi, m)].astype(np.float32)
-    # points around and inside the boxes, plus background
-    pts = [rng.uniform(-45, 45, (200, 3))]
-    for b in boxes:
-        local = rng.uniform(-0.7, 0.7, (40, 3)) * b[3:6]
-        c, s = np.cos(b[6]), np.sin(b[6])
-        pts.append(np.c_[local[:, 0] * c - local[:, 1] * s + b[0], local[:, 0] * s + local[:, 1] * c + b[1],
-                         local[:, 2] + b[2]])
-    xyz = np.concatenate(pts)
-    points = np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float32)
+    boxes = box_strategy(count=(0, 6), size=(0.5, 5.0), centre=(-40.0, 40.0), z=(-2.0, 1.0),
+                         heading=(-np.pi, np.pi), degenerate=NEAR_CASES)
+    # points around and inside the boxes (on their faces too), plus background; intensity in [0, 1]
+    points, boxes = draw(scenes(boxes=boxes, points=(50, 300), features=1, dtype=np.float32))
+    m = len(boxes)
     names = np.array([CLASSES[i % 3] for i in range(m)])
     return Frame("f", points, boxes, names, annotations={"label": np.arange(m) % 3,
                                                          "bbox": np.zeros((m, 4), np.float32)})
 
 
 def _assert_membership_kept(before: Frame, after: Frame):
-    inside0, margin0 = _inside_brute_force(before.points, before.boxes)
-    inside1, margin1 = _inside_brute_force(after.points, after.boxes)
+    inside0, margin0 = (reference_points_in_boxes_mask(before.points, before.boxes),
+                        reference_face_distance(before.points, before.boxes))
+    inside1, margin1 = (reference_points_in_boxes_mask(after.points, after.boxes),
+                        reference_face_distance(after.points, after.boxes))
     clear = (margin0 > 1e-3) & (margin1 > 1e-3)  # float32 rounding may move points on a face
     np.testing.assert_array_equal(inside0[clear], inside1[clear])
     assert inside0.any() or before.num_boxes == 0

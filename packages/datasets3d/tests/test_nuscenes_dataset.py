@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from apro3d.box_ops.testing import reference_points_in_boxes_mask
 from apro3d.datasets3d.nuscenes import (
     CATEGORY_TO_DETECTION_NAME,
     CLASS_NAMES,
@@ -97,18 +98,6 @@ def real_sample_tables(nuscenes_samples: Path, root: Path) -> tuple[dict, dict]:
     return info, tables
 
 
-def _count_in_boxes(points, boxes):
-    counts = []
-    for b in boxes:
-        c, s = np.cos(b[6]), np.sin(b[6])
-        rel = points[:, :3] - b[:3]
-        local_x = rel[:, 0] * c + rel[:, 1] * s
-        local_y = -rel[:, 0] * s + rel[:, 1] * c
-        counts.append(int(np.sum((np.abs(local_x) <= b[3] / 2) & (np.abs(local_y) <= b[4] / 2)
-                                 & (np.abs(rel[:, 2]) <= b[5] / 2))))
-    return np.array(counts)
-
-
 def test_real_keyframe_boxes_come_back_and_contain_their_points(nuscenes_samples, tmp_path):
     info, _ = real_sample_tables(nuscenes_samples, tmp_path)
     ds = NuScenesDataset(tmp_path, "v1.0-mini", "mini_train", sweeps=10, drop_empty_boxes=False)
@@ -130,7 +119,7 @@ def test_real_keyframe_boxes_come_back_and_contain_their_points(nuscenes_samples
     assert not frame.annotations["velocity_valid"].any() and np.all(frame.boxes[:, 7:] == 0)
     # the README: with z at the centre 61 of the 69 boxes hold exactly num_lidar_pts points; 60 of
     # them are among the 68 boxes of the 10 classes (the 69th is an unmapped category)
-    counts = _count_in_boxes(frame.points, frame.boxes.astype(np.float64))
+    counts = reference_points_in_boxes_mask(frame.points, frame.boxes.astype(np.float64)).sum(axis=0)
     exact = counts == frame.annotations["num_lidar_pts"]
     assert exact.sum() >= 60
     assert np.all(np.abs(counts - frame.annotations["num_lidar_pts"]) <= 16)

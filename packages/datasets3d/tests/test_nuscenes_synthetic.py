@@ -13,6 +13,7 @@ import sys
 import numpy as np
 import pytest
 
+from apro3d.box_ops.testing import reference_points_in_boxes_mask
 from apro3d.datasets3d.nuscenes import (
     CVPR_2019,
     DetectionConfig,
@@ -36,14 +37,6 @@ def synthetic(tmp_path_factory):
 def _frames(synthetic, split, **kw):
     ds = NuScenesDataset(synthetic.root, "v1.0-mini", split, sweeps=10, **kw)
     return ds, [ds[i] for i in range(len(ds))]
-
-
-def _inside(points, box, margin):
-    c, s = np.cos(box[6]), np.sin(box[6])
-    rel = points[:, :3].astype(np.float64) - box[:3]
-    lx, ly = rel[:, 0] * c + rel[:, 1] * s, -rel[:, 0] * s + rel[:, 1] * c
-    return ((np.abs(lx) <= box[3] / 2 + margin) & (np.abs(ly) <= box[4] / 2 + margin)
-            & (np.abs(rel[:, 2]) <= box[5] / 2 + margin))
 
 
 @pytest.mark.parametrize("split", ["mini_train", "mini_val"])
@@ -73,12 +66,12 @@ def test_sweeps_are_moved_into_the_keyframe_frame(synthetic, split):
                     continue
                 moved = b.copy()
                 moved[:2] -= b[7:9] * lag          # where the object was `lag` seconds earlier
-                inside = _inside(scan[mine], moved, margin=0.1)
+                inside = reference_points_in_boxes_mask(scan[mine], moved[None], extra=0.2)[:, 0]
                 assert inside.mean() > 0.98, (k, oi, inside.mean())
                 speed = np.hypot(*b[7:9])
                 checked["moving" if speed > 0 else "static"] += 1
                 if speed * lag > 0.5:
-                    unshifted.append(_inside(scan[mine], b, margin=0.1))
+                    unshifted.append(reference_points_in_boxes_mask(scan[mine], b[None], extra=0.2)[:, 0])
             start += hits.size
             if k + 1 < f.meta["num_scans"]:
                 sd = t.get("sample_data", sd["prev"])

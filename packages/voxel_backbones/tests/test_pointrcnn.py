@@ -14,6 +14,7 @@ import torch
 
 from apro3d.box_ops import PointResidualCoder
 from apro3d.box_ops.structures import Detections, GroundTruth
+from apro3d.box_ops.testing import reference_ball_query, reference_farthest_point_sample
 from apro3d.voxel_backbones.point_head_box import PointHeadBox, PointHeadBoxConfig
 from apro3d.voxel_backbones.pointnet2_msg import FeaturePropagation, PointNet2MSG, PointNet2MSGConfig, SetAbstractionMSG
 from apro3d.voxel_backbones.pointrcnn import (
@@ -197,14 +198,6 @@ def test_sampling_rejects_empty_frames_and_bad_points():
 # backbone levels against brute force
 # ------------------------------------------------------------------------------------------------
 
-def _fps(x: np.ndarray, s: int) -> list[int]:
-    picks, dist = [0], np.full(len(x), np.inf)
-    for _ in range(s - 1):
-        dist = np.minimum(dist, ((x - x[picks[-1]]) ** 2).sum(1))
-        picks.append(int(np.argmax(dist)))
-    return picks
-
-
 def test_msg_set_abstraction_matches_brute_force():
     torch.manual_seed(0)
     sa = SetAbstractionMSG(5, (0.4, 0.9), (3, 6), ((6, 8), (5, 7)), in_channels=2).eval()
@@ -214,12 +207,13 @@ def test_msg_set_abstraction_matches_brute_force():
     assert out.shape == (2, 15, 5)
     for b in range(2):
         x = xyz[b].double().numpy()
-        picks = _fps(x, 5)
+        picks = reference_farthest_point_sample(x[None], 5)[0].tolist()
         np.testing.assert_allclose(new_xyz[b].numpy(), x[picks], atol=1e-6)
         for s, c in enumerate(picks):
             parts = []
             for radius, k, mlp in zip((0.4, 0.9), (3, 6), sa.mlps, strict=True):
-                near = [j for j in range(25) if ((x[j] - x[c]) ** 2).sum() < radius ** 2][:k]
+                idx, count = reference_ball_query(x[None], x[None, c:c + 1], radius, k)
+                near = idx[0, 0, : count[0, 0]].tolist()
                 near += [near[0]] * (k - len(near))
                 grouped = torch.cat([(xyz[b, near] - xyz[b, c]).T, feats[b][:, near]], 0)[None, :, None]
                 parts.append(mlp(grouped).amax(dim=3)[0, :, 0])
