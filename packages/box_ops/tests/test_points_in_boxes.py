@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 
 from apro3d.box_ops import enlarge, points_in_boxes, points_in_boxes_mask
 from apro3d.box_ops.testing import boxes as box_strategy
@@ -57,7 +57,7 @@ def test_random_scenes_equal_brute_force(dtype, kind):
         np.testing.assert_array_equal(idx, reference_points_in_boxes(points, boxes))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(scene=scenes(boxes=box_strategy(count=(0, 20), size=(0.01, 50.0), centre=(-20.0, 40.0), z=(-2.0, 0.0),
                                        layout="clustered", degenerate=True), points=(0, 300)))
 def test_property_equals_brute_force(scene):

@@ -40,6 +40,7 @@ from apro3d.box_ops.testing import (
     reference_nms,
     reference_points_in_boxes,
     reference_points_in_boxes_mask,
+    reference_points_to_box_frame,
     reference_three_interpolate,
     reference_three_nn,
     scenes,
@@ -382,11 +383,13 @@ PREDICATES = {
     "nested": lambda b: any(_is_nested(p, q) for p, q in _pairs_of(b)),
     "identical": lambda b: any((p[:6] == q[:6]).all() for p, q in _pairs_of(b)),
     "near_parallel": lambda b: any(0 < _heading_gap(p, q) < 1e-4 for p, q in _pairs_of(b)),
-    "wrap_heading": lambda b: any(abs(h) >= math.pi and math.remainder(h, math.pi / 2) == 0 for h in b[:, 6]) or any(
-        p[6] != q[6] and (p[:6] == q[:6]).all() and math.remainder(p[6] - q[6], math.pi) == 0 for p, q in _pairs_of(b)),
+    "wrap_heading": lambda b: any(abs(h) >= math.pi - 1e-12 and abs(math.remainder(h, math.pi / 2)) < 1e-12
+                                  for h in b[:, 6]) or any(
+        p[6] != q[6] and (p[:6] == q[:6]).all() and abs(math.remainder(p[6] - q[6], math.pi)) < 1e-12
+        for p, q in _pairs_of(b)),
     "axis_aligned": lambda b: any(r[6] == 0 and (np.round(r[:6] * 64) == r[:6] * 64).all() for r in b),
     "outlier": lambda b: np.ptp(b[:, 0]) > 1e3 or np.ptp(b[:, 1]) > 1e3,
-    "huge_offset": lambda b: (np.abs(b[:, :2]) > 900).any(axis=1).all(),
+    "huge_offset": lambda b: (np.hypot(b[:, 0], b[:, 1]) > 850).all(),  # 1e3 m or more, from +-80 m
 }
 
 
@@ -411,22 +414,19 @@ def test_box_pairs_land_in_the_iou_band(data, lo, width, mode, dtype, degenerate
     assert (b[3:6] >= np.float32(0.05) * 0.999).all() and (b[3:6] <= 20.0 * 1.001).all()
 
 
+AXIS_ALIGNED = np.array([[1.0, 2.0, -1.0, 4.0, 2.0, 1.5, 0.0], [-3.25, 0.5, 0.25, 0.5, 1.0, 2.0, 0.0]])
+
+
 def test_point_clouds_put_points_exactly_on_faces_edges_and_corners():
-    def on_boundary(s, order):
-        local = np.abs(_local(s))
-        half = s.boxes[None, :, 3:6] / 2
-        return ((local == half).sum(-1) == order).any() & (local <= half).all(-1).any()
+    def on_boundary(points, order):
+        local = np.abs(reference_points_to_box_frame(points, AXIS_ALIGNED))
+        half = AXIS_ALIGNED[None, :, 3:6] / 2
+        return bool((((local == half).sum(-1) == order) & (local <= half).all(-1)).any())
 
-    for order in (1, 2, 3):  # face, edge, corner of an axis-aligned box
-        found = find(scenes(), lambda s, order=order: s.boxes.size > 0 and bool(on_boundary(s, order)),
-                     settings=settings(max_examples=500, database=None, deadline=None))
+    for order in (1, 2, 3):  # face, edge, corner
+        found = find(point_clouds(AXIS_ALIGNED, count=(1, 10)), lambda p, order=order: on_boundary(p, order),
+                     settings=settings(max_examples=300, database=None, deadline=None))
         assert on_boundary(found, order)
-
-
-def _local(scene):
-    from apro3d.box_ops.testing import references
-
-    return references.reference_points_to_box_frame(scene.points, scene.boxes)
 
 
 @settings(max_examples=50, deadline=None)
@@ -473,7 +473,7 @@ def _bottom_centred_iou_3d(a, b):
 
 
 def _faces_exclusive_mask(points, boxes_):
-    local = _local(type("S", (), {"points": points, "boxes": boxes_}))
+    local = reference_points_to_box_frame(points, boxes_)
     return (np.abs(local) < boxes_[None, :, 3:6] / 2).all(axis=-1)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from apro3d.box_ops import iou_bev, points_in_boxes, points_in_boxes_mask
@@ -51,7 +51,7 @@ def _assert_membership_kept(before: Frame, after: Frame):
     assert inside0.any() or before.num_boxes == 0
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(frame=frames(), angle=st.floats(-np.pi / 4, np.pi / 4), factor=st.floats(0.95, 1.05))
 def test_global_transforms_keep_points_in_their_boxes(frame, angle, factor):
     for after in (RandomFlipX().apply(frame), RandomRotation().apply(frame, angle),
@@ -64,7 +64,7 @@ def test_global_transforms_keep_points_in_their_boxes(frame, angle, factor):
         np.testing.assert_array_equal(after.points[:, 3], frame.points[:, 3])  # intensity untouched
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(frame=frames(), seed=st.integers(0, 2**32 - 1))
 def test_composed_random_pipeline_keeps_membership(frame, seed):
     pipeline = Compose([RandomFlipX(0.5), RandomRotation(), RandomScaling()])

@@ -362,17 +362,17 @@ def _into_band(a: np.ndarray, b: np.ndarray, band: tuple[float, float], mode: st
 _POINT_KINDS = ("background", "inside", "face", "edge", "corner", "outside_face")
 
 
-def _surface_point(draw, box: np.ndarray, kind: str) -> np.ndarray:
+def _surface_point(rng: np.random.Generator, box: np.ndarray, kind: str) -> np.ndarray:
     half = box[3:6] / 2
     n_fixed = {"inside": 0, "face": 1, "outside_face": 1, "edge": 2, "corner": 3}[kind]
-    axes = draw(st.permutations([0, 1, 2]))[:n_fixed]
-    local = np.array([draw(st.floats(-1.0, 1.0)) for _ in range(3)])
+    axes = rng.permutation(3)[:n_fixed]
+    local = rng.uniform(-1.0, 1.0, 3)
     if kind == "inside":
         local *= 0.999
     for ax in axes:
-        local[ax] = draw(st.sampled_from([-1.0, 1.0]))
+        local[ax] = rng.choice([-1.0, 1.0])
     local = local * half
-    if kind == "outside_face":  # just beyond the face: one ulp-ish step out, exact on the 1/64 grid
+    if kind == "outside_face":  # just beyond the face: 2**-30 m out, exact on the 1/64 grid
         ax = axes[0]
         local[ax] += math.copysign(max(2.0**-30, abs(local[ax]) * 2.0**-40), local[ax])
     if box[6] == 0.0:  # exact: no rotation
@@ -426,21 +426,25 @@ def _point_clouds(draw, b, n_range, batch, d, lo, hi, features, degenerate):
     if b is not None:
         kinds = _POINT_KINDS if degenerate else _POINT_KINDS[:2]
         n = draw(st.integers(*n_range))
+        # hundreds of points: their coordinates come from numpy, seeded by one draw, so that
+        # generation stays fast (hypothesis shrinks the count and the seed)
+        rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+        box_lo = np.minimum(lo, b[:, :3].min(axis=0) - 1) if len(b) else np.full(3, lo)
+        box_hi = np.maximum(hi, b[:, :3].max(axis=0) + 1) if len(b) else np.full(3, hi)
         rows = []
         for _ in range(n):
-            kind = draw(st.sampled_from(kinds)) if len(b) else "background"
+            kind = kinds[rng.integers(len(kinds))] if len(b) else "background"
             if kind == "background":
-                box_lo = np.minimum(lo, b[:, :3].min(axis=0) - 1) if len(b) else np.full(3, lo)
-                box_hi = np.maximum(hi, b[:, :3].max(axis=0) + 1) if len(b) else np.full(3, hi)
-                rows.append([draw(st.floats(float(box_lo[k]), float(box_hi[k]))) for k in range(3)])
+                rows.append(rng.uniform(box_lo, box_hi))
             else:
-                rows.append(_surface_point(draw, b[draw(st.integers(0, len(b) - 1))], kind))
+                rows.append(_surface_point(rng, b[rng.integers(len(b))], kind))
         xyz = np.array(rows, dtype=np.float64).reshape(n, 3)
-        return _with_features(draw, xyz, features, d)
+        return _with_features(rng, xyz, features, d)
     frames = 1 if batch is None else batch
     n = draw(st.integers(*n_range))
     clouds = np.stack([_free_cloud(draw, n, lo, hi, degenerate) for _ in range(frames)])
-    clouds = np.stack([_with_features(draw, c, features, d) for c in clouds])
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    clouds = np.stack([_with_features(rng, c, features, d) for c in clouds])
     return clouds[0] if batch is None else clouds
 
 
@@ -455,9 +459,9 @@ def _free_cloud(draw, n: int, lo: float, hi: float, degenerate: bool) -> np.ndar
         xyz = lo + step * rng.integers(0, 8, (n, 3)).astype(np.float64)
     elif layout == "duplicates" and n > 1:
         xyz[n // 2:] = xyz[rng.integers(0, max(n // 2, 1), n - n // 2)]
-    elif layout == "line":
+    elif layout == "line" and n:
         xyz[:, 1:] = xyz[:1, 1:]
-    elif layout == "plane":
+    elif layout == "plane" and n:
         xyz[:, 2] = xyz[0, 2]
     elif layout == "clusters" and n:
         centres = np.array([[lo, lo, lo], [hi, hi, hi]]) * 0.9
@@ -465,10 +469,9 @@ def _free_cloud(draw, n: int, lo: float, hi: float, degenerate: bool) -> np.ndar
     return xyz
 
 
-def _with_features(draw, xyz: np.ndarray, features: int, dtype: np.dtype) -> np.ndarray:
+def _with_features(rng: np.random.Generator, xyz: np.ndarray, features: int, dtype: np.dtype) -> np.ndarray:
     if features:
-        f = np.array([[draw(st.floats(0, 1)) for _ in range(features)] for _ in range(len(xyz))])
-        xyz = np.concatenate([xyz, f.reshape(len(xyz), features)], axis=1)
+        xyz = np.concatenate([xyz, rng.uniform(0, 1, (len(xyz), features))], axis=1)
     return xyz.astype(dtype)
 
 
