@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import shapely
 import trimesh
-from hypothesis import HealthCheck, find, given, settings
+from hypothesis import HealthCheck, Phase, find, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection, cKDTree
@@ -455,7 +455,9 @@ def test_strategy_arguments_are_checked():
 # ------------------------------------------------------------------------------------------------
 # deliberately wrong ops are caught within hypothesis' default example budget
 # ------------------------------------------------------------------------------------------------
-DEFAULT_BUDGET = settings(deadline=None, database=None)  # default max_examples; the references are slow
+# hypothesis' default max_examples; no deadline (the references are slow) and no shrinking (a caught
+# wrong op is all these tests need to see; shrinking a scene can take minutes)
+DEFAULT_BUDGET = settings(deadline=None, database=None, phases=[Phase.generate])
 
 
 def _heading_flipped_iou_bev(a, b):
@@ -508,7 +510,7 @@ def test_exclusive_faces_are_caught():
 
 
 def test_the_right_ops_pass_the_same_checks():
-    @DEFAULT_BUDGET
+    @settings(deadline=None, database=None)
     @given(pair=box_pairs(), scene=scenes())
     def check(pair, scene):
         assert_matches(iou_bev, reference_iou_bev, pair[0][None], pair[1][None], atol=1e-6)
@@ -520,18 +522,18 @@ def test_the_right_ops_pass_the_same_checks():
 
 def test_assert_matches_reports_the_first_failing_case():
     a = np.array([[0.0, 0, 0, 2, 1, 1, 0.3]])
-    b = np.array([[0.5, 0, 0, 2, 1, 1, -0.2]])
+    b = np.array([[0.5, 0.25, 0, 2, 1, 1, -0.2]])  # off the x axis: flipping both headings is no mirror image
     with pytest.raises(AssertionError) as err:
         assert_matches(_heading_flipped_iou_bev, reference_iou_bev, a, b, atol=1e-9)
     text = str(err.value)
-    want, got = reference_iou_bev(a, b)[0, 0], _heading_flipped_iou_bev(a, b)[0, 0]
+    want, got = float(reference_iou_bev(a, b)[0, 0]), float(_heading_flipped_iou_bev(a, b)[0, 0])
     assert "_heading_flipped_iou_bev(...) differs from the reference at index [0, 0]" in text
     assert f"got:  {got!r}" in text and f"want: {want!r}" in text and f"difference: {got - want!r}" in text
-    assert "np.array([[0.5, 0.0, 0.0, 2.0, 1.0, 1.0, -0.2]], dtype=np.float64)" in text  # pasteable input
+    assert "np.array([[0.5, 0.25, 0.0, 2.0, 1.0, 1.0, -0.2]], dtype=np.float64)" in text  # pasteable input
     # integer outputs: exact, both index lists shown
     boxes_ = np.array([[0, 0, 0, 3, 1, 1, 0], [1, 0, 0, 3, 1, 1, 0]], float)
-    with pytest.raises(AssertionError, match=r"got \(all\):  \[1\]\n  want \(all\): \[1, 0\]"):
-        assert_matches(lambda *a: np.array([1]), reference_nms, boxes_, np.array([0.5, 0.9]), 0.5)
+    with pytest.raises(AssertionError, match=r"got \(all\):  \[0, 1\]\n  want \(all\): \[1, 0\]"):
+        assert_matches(lambda *a: np.array([0, 1]), reference_nms, boxes_, np.array([0.5, 0.9]), 0.5)
     with pytest.raises(AssertionError, match=r"shape \(2,\) differs from the reference's \(1,\)"):
         assert_matches(lambda *a: np.array([1, 0]), reference_nms, boxes_, np.array([0.5, 0.9]), 0.4)
     assert_matches(iou_bev, reference_iou_bev, a, b, atol=1e-9)  # passes silently

@@ -21,7 +21,7 @@ def _numpy(x: Any) -> Any:
 def _literal(a: np.ndarray) -> str:
     """A numpy literal that can be pasted back, every float at full precision."""
     body = np.array2string(a, separator=", ", threshold=10_000, max_line_width=100,
-                           floatmode="unique", formatter={"float_kind": repr})
+                           floatmode="unique", formatter={"float_kind": lambda v: repr(float(v))})
     return f"np.array({body}, dtype=np.{a.dtype.name})"
 
 
