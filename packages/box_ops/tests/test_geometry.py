@@ -22,20 +22,21 @@ from apro3d.box_ops import (
     rotate_points_z,
 )
 from apro3d.box_ops.geometry import CORNER_SIGNS
+from apro3d.box_ops.testing import DEGENERATE_CASES
+from apro3d.box_ops.testing import boxes as box_strategy
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 finite = dict(allow_nan=False, allow_infinity=False)
 
 
-@st.composite
-def boxes_strategy(draw, max_n=6, extra_cols=0):
-    n = draw(st.integers(0, max_n))
-    centre = draw(hnp.arrays(np.float64, (n, 3), elements=st.floats(-80, 80, **finite)))
-    size = draw(hnp.arrays(np.float64, (n, 3), elements=st.floats(0.01, 50, **finite)))
-    heading = draw(hnp.arrays(np.float64, (n, 1), elements=st.floats(-10, 10, **finite)))
-    extra = draw(hnp.arrays(np.float64, (n, extra_cols), elements=st.floats(-5, 5, **finite)))
-    return np.concatenate([centre, size, heading, extra], axis=1)
+# centres stay within 80 m: the shoelace check below works in world coordinates
+NEAR_CASES = [c for c in DEGENERATE_CASES if c not in ("outlier", "huge_offset")]
+
+
+def boxes_strategy(max_n=6, extra_cols=0):
+    return box_strategy(count=(0, max_n), centre=(-80.0, 80.0), z=(-80.0, 80.0), size=(0.01, 50.0),
+                        heading=(-10.0, 10.0), columns=7 + extra_cols, degenerate=NEAR_CASES)
 
 
 def as_kind(x: np.ndarray, kind: str, dtype):
