@@ -6,12 +6,19 @@ For every position encoding and both attention types (sequential scheme, 3 sweep
 bytes autograd saves for backward in the train step (the activations a training step must hold).
 Synthetic scene: 30 objects per frame, feature-map point counts of a KITTI frame (F1 20k, F3 5k,
 F4 2k points). Prints a Markdown table. Usage: python benchmarks/rfe.py [--repeats N] [--threads T]
+[--attention vector multihead] [--position-encoding ...]
+
+Rates: the model's multiply-adds (``roi_refiners.flops.rfe_forward_macs``: encode + heads, dense
+layout; 2 FLOP each) over the measured time — for the train step 3x the forward's (backward ~ 2x
+forward), of the 2 x 128 sampled ROIs — and that as a fraction of this machine's float32 matmul
+rate, measured here with a 2048^3 matmul at the same thread count.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import time
 
@@ -19,6 +26,10 @@ import torch
 
 from apro3d.box_ops.structures import GroundTruth, PointFeatures, Proposals, RPNOutput
 from apro3d.roi_refiners import RoiFeatureEncoder, RoiFeatureEncoderConfig
+from apro3d.roi_refiners.flops import rfe_forward_macs
+
+ATTENTIONS = ("vector", "multihead")
+ENCODINGS = ("none", "center", "center_and_vertices", "vertices")
 
 N_POINTS = {"x_conv1": 20000, "x_conv3": 5000, "x_conv4": 2000}
 CHANNELS = {"x_conv1": 16, "x_conv3": 64, "x_conv4": 64}
@@ -117,34 +128,51 @@ def bench_train(model, rpn_out, gt, repeats):
     return timed(step, repeats), mem
 
 
+def matmul_gflops(repeats: int = 5, n: int = 2048) -> float:
+    """This machine's float32 matmul rate (GFLOP/s) at the current thread count."""
+    a = torch.randn(n, n)
+    b = torch.randn(n, n)
+    return 2 * n**3 / (timed(lambda: a @ b, repeats) * 1e-3) / 1e9
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--attention", nargs="+", default=list(ATTENTIONS), choices=ATTENTIONS)
+    ap.add_argument("--position-encoding", nargs="+", default=list(ENCODINGS), choices=ENCODINGS)
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
     test_out, _ = scene(1, 100, g)
     train_out, train_gt = scene(2, 512, g)
+    peak = matmul_gflops()
     print(
-        f"torch {torch.__version__}, {torch.get_num_threads()} threads, median of {args.repeats} runs (ms)\n"
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, median of {args.repeats} runs (ms); "
+        f"float32 matmul {peak:.0f} GFLOP/s; load average {os.getloadavg()[0]:.1f}\n"
     )
     print(
         "| attention | position encoding | params | test pool | test attention | test heads | test total "
-        "(100 ROIs) | train step fwd+bwd (2x128 ROIs) | train saved activations (MiB) |"
+        "(100 ROIs) | test GFLOP/s (of matmul) | train step fwd+bwd (2x128 ROIs) | train GFLOP/s (of matmul) "
+        "| train saved activations (MiB) |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
-    for attention in ("vector", "multihead"):
-        for pe in ("none", "center", "center_and_vertices", "vertices"):
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for attention in args.attention:
+        for pe in args.position_encoding:
             torch.manual_seed(0)
-            model = RoiFeatureEncoder(RoiFeatureEncoderConfig(attention=attention, position_encoding=pe))
+            cfg = RoiFeatureEncoderConfig(attention=attention, position_encoding=pe)
+            model = RoiFeatureEncoder(cfg)
             n_params = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("auxiliary."))
             t = bench_test(model, test_out, args.repeats)
             train_ms, mem = bench_train(model, train_out, train_gt, args.repeats)
+            test_rate = 2 * rfe_forward_macs(cfg, 100)["total"] / (t["total"] * 1e-3) / 1e9
+            n_train = 2 * cfg.targets.rois_per_frame
+            train_rate = 3 * 2 * rfe_forward_macs(cfg, n_train)["total"] / (train_ms * 1e-3) / 1e9
             print(
                 f"| {attention} | {pe} | {n_params:,} | {t['pool']:.1f} | {t['attention']:.1f} "
-                f"| {t['heads']:.2f} | {t['total']:.1f} | {train_ms:.0f} | {mem:.0f} |",
+                f"| {t['heads']:.2f} | {t['total']:.1f} | {test_rate:.1f} ({test_rate / peak:.0%}) "
+                f"| {train_ms:.0f} | {train_rate:.1f} ({train_rate / peak:.0%}) | {mem:.0f} |",
                 flush=True,
             )
 

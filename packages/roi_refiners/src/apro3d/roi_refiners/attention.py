@@ -11,9 +11,22 @@ import math
 import torch
 from torch import Tensor, nn
 
+from .point_rows import PointRows, bn_act_linear, dense_rows, segment_softmax_sum
+
 __all__ = ["VectorAttention", "MultiHeadAttention", "ATTENTION_TYPES"]
 
 ATTENTION_TYPES = ("vector", "multihead")
+
+
+def _keys_values(key: nn.Linear, value: nn.Linear, rows: PointRows) -> tuple[Tensor, Tensor]:
+    """ψ(f) and α(f) of every row, (U, d) each; with ``rows.projection`` P the products ψP and αP
+    (d x C) are applied to the raw features, which is cheaper than projecting them first when C < d."""
+    w = torch.cat([key.weight, value.weight])
+    if rows.projection is not None:
+        w = w @ rows.projection
+    kv = rows.features @ w.T
+    d = key.weight.shape[0]
+    return kv[:, :d], kv[:, d:]
 
 
 class VectorAttention(nn.Module):
@@ -36,16 +49,20 @@ class VectorAttention(nn.Module):
 
     def forward(self, roi: Tensor, points: Tensor, zeta: Tensor | None) -> Tensor:
         """roi: (R, d); points: (R, M, d); zeta: (R, M, d) or None. Returns (R, d)."""
-        q = self.query(roi)
-        k = self.key(points)
-        v = self.value(points)
-        rel = q.unsqueeze(1) - k
+        r, m, d = points.shape
+        z = None if zeta is None else zeta.reshape(r * m, d)
+        return self.forward_rows(roi, dense_rows(points, None), z)
+
+    def forward_rows(self, roi: Tensor, rows: PointRows, zeta: Tensor | None) -> Tensor:
+        """roi: (R, d); rows: the points; zeta: (U, d) per row or None. Returns (R, d)."""
+        k, v = _keys_values(self.key, self.value, rows)
+        rel = self.query(roi).index_select(0, rows.roi) - k
         if zeta is not None:
             rel = rel + zeta
             v = v + zeta
-        r, m, d = rel.shape
-        logits = self.weight_mlp(rel.reshape(r * m, d)).reshape(r, m, d)
-        return (torch.softmax(logits, dim=1) * v).sum(dim=1)
+        l1, bn, _, l2 = self.weight_mlp
+        logits = bn_act_linear(rel, l1.weight, bn, "relu", l2.weight, rows)
+        return segment_softmax_sum(logits, v.unsqueeze(-1), rows).squeeze(-1)
 
 
 class MultiHeadAttention(nn.Module):
@@ -66,16 +83,20 @@ class MultiHeadAttention(nn.Module):
         self.value = nn.Linear(dim, dim, bias=False)
 
     def forward(self, roi: Tensor, points: Tensor, zeta: Tensor | None) -> Tensor:
+        """roi: (R, d); points: (R, M, d); zeta: (R, M, d) or None. Returns (R, d)."""
         r, m, d = points.shape
+        z = None if zeta is None else zeta.reshape(r * m, d)
+        return self.forward_rows(roi, dense_rows(points, None), z)
+
+    def forward_rows(self, roi: Tensor, rows: PointRows, zeta: Tensor | None) -> Tensor:
+        """roi: (R, d); rows: the points; zeta: (U, d) per row or None. Returns (R, d)."""
+        r, d = roi.shape
         h, dh = self.heads, d // self.heads
-        q = self.query(roi).view(r, 1, h, dh)
-        k = self.key(points)
-        v = self.value(points)
+        k, v = _keys_values(self.key, self.value, rows)
         if zeta is not None:
             k = k - zeta
             v = v + zeta
-        k = k.view(r, m, h, dh)
-        v = v.view(r, m, h, dh)
-        logits = (q * k).sum(-1) / math.sqrt(dh)  # (R, M, H)
-        w = torch.softmax(logits, dim=1).unsqueeze(-1)
-        return (w * v).sum(dim=1).reshape(r, d)
+        u = k.shape[0]
+        q = self.query(roi).index_select(0, rows.roi)
+        logits = (q * k).view(u, h, dh).sum(-1) / math.sqrt(dh)  # (U, H)
+        return segment_softmax_sum(logits, v.view(u, h, dh), rows).reshape(r, d)

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from .attention import ATTENTION_TYPES, MultiHeadAttention, VectorAttention
+from .point_rows import PointRows, bn_act_linear, dense_rows
 
 __all__ = ["AttentionModule", "DropPath"]
 
@@ -72,11 +73,15 @@ class AttentionModule(nn.Module):
 
     def forward(self, roi: Tensor, points: Tensor, position: Tensor | None) -> Tensor:
         """roi: (R, d); points: (R, M, d); position: (R, M, D) or None. Returns (R, d)."""
+        return self.forward_rows(roi, dense_rows(points, position))
+
+    def forward_rows(self, roi: Tensor, rows: PointRows) -> Tensor:
+        """roi: (R, d); rows: the pooled points (see ``point_rows``). Returns (R, d)."""
         zeta = None
         if self.position_mlp is not None:
-            if position is None:
+            if rows.position is None:
                 raise ValueError("position: this module has a position MLP and needs its input, got None")
-            r, m, dp = position.shape
-            zeta = self.position_mlp(position.reshape(r * m, dp)).reshape(r, m, -1)
-        roi = roi + self.drop_path(self.attention(self.norm_attention(roi), points, zeta))
+            l1, bn, _, l2 = self.position_mlp
+            zeta = bn_act_linear(rows.position, l1.weight, bn, "gelu", l2.weight, rows)
+        roi = roi + self.drop_path(self.attention.forward_rows(self.norm_attention(roi), rows, zeta))
         return roi + self.drop_path(self.mlp(self.norm_mlp(roi)))

@@ -15,13 +15,14 @@ import torch
 from torch import Tensor, nn
 
 from .attention_module import AttentionModule
+from .point_rows import PointRows
 
-__all__ = ["SCHEMES", "SequentialScheme", "AllAtOnceScheme", "drop_path_schedule"]
+__all__ = ["SCHEMES", "SequentialScheme", "AllAtOnceScheme", "concat_rows", "drop_path_schedule"]
 
 SCHEMES = ("sequential", "all_at_once")
 
-# pooled source -> (point features projected to d_a (R, M, d), position MLP input (R, M, D) or None)
-Pooled = dict[str, tuple[Tensor, Tensor | None]]
+# pooled source -> its points as rows (features, position MLP input, projection to d_a)
+Pooled = dict[str, PointRows]
 
 
 def drop_path_schedule(n: int, max_drop_path: float) -> list[float]:
@@ -52,8 +53,7 @@ class SequentialScheme(nn.Module):
     def forward(self, roi: Tensor, pooled: Pooled) -> Tensor:
         for sweep in self.sweeps:
             for src, module in zip(self.sources, sweep, strict=True):
-                feats, pos = pooled[src]
-                roi = module(roi, feats, pos)
+                roi = module.forward_rows(roi, pooled[src])
         return roi
 
 
@@ -72,9 +72,27 @@ class AllAtOnceScheme(nn.Module):
         self.stack = nn.ModuleList(make_module(p) for p in drop_path_schedule(depth, max_drop_path))
 
     def forward(self, roi: Tensor, pooled: Pooled) -> Tensor:
-        feats = torch.cat([pooled[s][0] for s in self.sources], dim=1)
-        pos_list = [pooled[s][1] for s in self.sources]
-        pos = None if pos_list[0] is None else torch.cat(pos_list, dim=1)
+        rows = concat_rows([pooled[s] for s in self.sources])
         for module in self.stack:
-            roi = module(roi, feats, pos)
+            roi = module.forward_rows(roi, rows)
         return roi
+
+
+def concat_rows(parts: Sequence[PointRows]) -> PointRows:
+    """The rows of several sources of the same ROIs as one set (projected to d_a first)."""
+    feats = [p.features if p.projection is None else p.features @ p.projection.T for p in parts]
+    pos = None if parts[0].position is None else torch.cat([p.position for p in parts])
+    weights = None
+    if any(p.weight is not None for p in parts):
+        weights = torch.cat(
+            [p.weight if p.weight is not None else p.features.new_ones(p.features.shape[0]) for p in parts]
+        )
+    return PointRows(
+        features=torch.cat(feats),
+        position=pos,
+        roi=torch.cat([p.roi for p in parts]),
+        weight=weights,
+        num_rois=parts[0].num_rois,
+        num_dense=sum(p.num_dense for p in parts),
+        uniform=None,
+    )

@@ -25,12 +25,18 @@ __all__ = ["PooledPoints", "pool_point_indices", "pool_points"]
 @dataclass(frozen=True)
 class PooledPoints:
     """Pooled points of R ROIs: xyz (R, M, 3) canonical, features (R, M, C), empty (R,) bool,
-    count (R,) int64 number of distinct points inside the enlarged ROI."""
+    count (R,) int64 number of distinct points inside the enlarged ROI.
+
+    cyclic: the layout ``pool_points`` gives: for an ROI with ``0 < count < M``, slots ``count..M-1``
+    repeat slots ``0..count-1`` cyclically, and all M slots of an empty ROI are equal (zero). Consumers
+    may then compute on the distinct slots only; False promises nothing about repeats.
+    """
 
     xyz: Tensor
     features: Tensor
     empty: Tensor
     count: Tensor
+    cyclic: bool = False
 
 
 def _check_boxes(boxes: Tensor, name: str) -> None:
@@ -151,4 +157,4 @@ def pool_points(
     empty = count == 0
     keep = (~empty).to(pooled_feat.dtype).view(-1, 1, 1)
     canon = points_to_box_frame(pooled_xyz, rois[:, :7].detach()) * keep.to(pooled_xyz.dtype)
-    return PooledPoints(xyz=canon, features=pooled_feat * keep, empty=empty, count=count)
+    return PooledPoints(xyz=canon, features=pooled_feat * keep, empty=empty, count=count, cyclic=True)

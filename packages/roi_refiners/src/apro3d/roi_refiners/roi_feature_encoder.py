@@ -28,6 +28,7 @@ from .box_coding import decode_residuals
 from .losses import RefinementLoss, RefinementLossConfig
 from .multi_scale import SCHEMES, AllAtOnceScheme, SequentialScheme
 from .point_head import AuxiliaryPointHead, AuxiliaryPointHeadConfig
+from .point_rows import PointRows, dense_rows
 from .pooling import PooledPoints, pool_points
 from .position_encoding import POSITION_ENCODINGS, position_input_dim, position_mlp_input
 from .target_sampler import RoiTargetConfig, RoiTargetSampler, prepare_rois
@@ -111,6 +112,34 @@ class RoiFeatureEncoderConfig:
             raise ValueError(f"pool_extra_width: expected 3 non-negative floats, got {self.pool_extra_width}")
         if not self.shared_fc:
             raise ValueError("shared_fc: expected at least one layer width, got none")
+
+
+def distinct_rows(pooled: PooledPoints, position: Tensor | None, projection: Tensor | None) -> PointRows:
+    """The pooled points as rows: with the cyclic layout of ``pool_points``, only the distinct slots
+    of each ROI (``min(count, M)``, one for an empty ROI), weighted by how often they occur.
+
+    position: (R, M, D) position MLP input or None; projection: (d, C) source projection weight.
+    """
+    feats = pooled.features
+    r, m, _ = feats.shape
+    distinct = pooled.count.clamp(1, m)
+    if not pooled.cyclic or r == 0 or bool((distinct == m).all()):
+        return dense_rows(feats, position, projection)
+    roi = torch.repeat_interleave(torch.arange(r, device=feats.device), distinct)
+    first = torch.cumsum(distinct, 0) - distinct
+    slot = torch.arange(roi.shape[0], device=feats.device) - first.index_select(0, roi)
+    per_roi = distinct.index_select(0, roi)
+    weight = torch.div(m - 1 - slot, per_roi, rounding_mode="floor") + 1
+    return PointRows(
+        features=feats[roi, slot],
+        position=None if position is None else position[roi, slot],
+        roi=roi,
+        weight=weight.to(feats.dtype),
+        num_rois=r,
+        num_dense=r * m,
+        uniform=None,
+        projection=projection,
+    )
 
 
 class RoiFeatureEncoder(nn.Module):
@@ -200,7 +229,7 @@ class RoiFeatureEncoder(nn.Module):
         for src, proj in zip(cfg.sources, self.source_projections, strict=True):
             p = pooled[src.name]
             pos = position_mlp_input(p.xyz, roi_sizes, p.empty, cfg.position_encoding)
-            inputs[src.name] = (proj(p.features), pos)
+            inputs[src.name] = distinct_rows(p, pos, proj.weight)
         roi = self.class_embedding(roi_labels)
         return self.scheme(roi, inputs)
 

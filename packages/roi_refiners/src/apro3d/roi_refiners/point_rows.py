@@ -1,0 +1,187 @@
+"""Pooled points as a flat list of distinct rows, and the per-point operators of the Attention Module.
+
+Pooling repeats the points of an ROI cyclically when fewer than M are inside (and an empty ROI's M
+points are all zero), so a (R, M) pooled tensor often holds each distinct point several times. Every
+per-point computation of the Attention Module gives the same values for copies of one point, and
+every reduction over points (softmax over an ROI's points, BatchNorm statistics over all rows) is a
+sum, so the module can run on the distinct rows alone, each weighted by its multiplicity: the same
+function of the same inputs, with fewer multiply-adds.
+
+:class:`PointRows` holds such rows; :func:`bn_act_linear` is ``Linear(act(BatchNorm(y)))`` with
+multiplicity-weighted batch statistics, saving only its input ``y`` for backward (the normalised and
+activated tensors are recomputed there); :func:`segment_softmax_sum` is the softmax over each ROI's
+rows followed by the weighted sum of values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["PointRows", "dense_rows", "bn_act_linear", "segment_softmax_sum"]
+
+
+@dataclass(frozen=True)
+class PointRows:
+    """Points of R ROIs as U rows.
+
+    features: (U, C); position: (U, D) or None; roi: (U,) int64 ROI of each row; weight: (U,) float
+    multiplicity of each row (None: every row once); num_rois: R; num_dense: number of rows the dense
+    (R, M) layout has (= Σ weight); uniform: M when the rows are exactly the dense (R, M) layout in
+    order (row r * M + j is point j of ROI r), else None; projection: (d, C) weight applied to the
+    features before the attention's own projections (None: ``features`` already have width d).
+    """
+
+    features: Tensor
+    position: Tensor | None
+    roi: Tensor
+    weight: Tensor | None
+    num_rois: int
+    num_dense: int
+    uniform: int | None
+    projection: Tensor | None = None
+
+
+def dense_rows(points: Tensor, position: Tensor | None, projection: Tensor | None = None) -> PointRows:
+    """Every point of ``points`` (R, M, C) a row of its own (position (R, M, D) or None)."""
+    r, m, c = points.shape
+    return PointRows(
+        features=points.reshape(r * m, c),
+        position=None if position is None else position.reshape(r * m, position.shape[-1]),
+        roi=torch.arange(r, device=points.device).repeat_interleave(m),
+        weight=None,
+        num_rois=r,
+        num_dense=r * m,
+        uniform=m,
+        projection=projection,
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+def _act_forward(pre: Tensor, act: str) -> Tensor:
+    return torch.relu_(pre) if act == "relu" else torch.nn.functional.gelu(pre)
+
+
+def _act_backward(grad: Tensor, pre: Tensor, act: str) -> Tensor:
+    if act == "relu":
+        return grad.masked_fill_(pre <= 0, 0.0)
+    return torch.ops.aten.gelu_backward(grad, pre)
+
+
+def _weighted_mean_var(y: Tensor, weight: Tensor | None, n: int) -> tuple[Tensor, Tensor]:
+    """Per-column mean and biased variance of the dense rows (two passes, as BatchNorm)."""
+    if weight is None:
+        var, mean = torch.var_mean(y, dim=0, correction=0)
+        return mean, var
+    mean = (weight @ y) / n
+    yc = y - mean
+    var = (weight @ yc.square_()) / n
+    return mean, var
+
+
+class _BatchNormActLinear(torch.autograd.Function):
+    """``act(BatchNorm_train(y)) @ w2.T`` with weighted batch statistics; saves y, not its images."""
+
+    @staticmethod
+    def forward(ctx, y, weight, n, gamma, beta, w2, eps, act):
+        mean, var = _weighted_mean_var(y, weight, n)
+        rstd = torch.rsqrt(var + eps)
+        scale = gamma * rstd
+        pre = torch.addcmul(beta - mean * scale, y, scale)
+        out = _act_forward(pre, act) @ w2.T
+        ctx.save_for_backward(y, weight, mean, rstd, gamma, beta, w2)
+        ctx.n, ctx.act = n, act
+        ctx.mark_non_differentiable(mean, var)
+        return out, mean, var
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out, _gm, _gv):
+        y, weight, mean, rstd, gamma, beta, w2 = ctx.saved_tensors
+        n, act = ctx.n, ctx.act
+        xhat = (y - mean) * rstd
+        pre = torch.addcmul(beta, xhat, gamma)
+        g = torch.relu(pre) if act == "relu" else torch.nn.functional.gelu(pre)
+        grad_w2 = grad_out.T @ g if ctx.needs_input_grad[5] else None
+        del g
+        dpre = _act_backward(grad_out @ w2, pre, act)
+        del pre
+        grad_beta = dpre.sum(0)
+        grad_gamma = (dpre * xhat).sum(0)
+        grad_y = None
+        if ctx.needs_input_grad[0]:
+            # dense rows: dy_j = γ·rstd·(g_j - mean(g) - x̂_j·mean(g·x̂)); a row standing for w copies
+            # receives the sum over its copies, and its upstream grad is already that sum.
+            k = gamma * rstd
+            a = grad_beta / n
+            b = grad_gamma / n
+            if weight is None:
+                grad_y = (dpre - a).sub_(xhat.mul_(b)).mul_(k)
+            else:
+                w = weight.unsqueeze(1)
+                grad_y = (dpre - w * a).sub_(xhat.mul_(b).mul_(w)).mul_(k)
+        return (
+            grad_y,
+            None,
+            None,
+            grad_gamma if ctx.needs_input_grad[3] else None,
+            grad_beta if ctx.needs_input_grad[4] else None,
+            grad_w2,
+            None,
+            None,
+        )
+
+
+def bn_act_linear(
+    x: Tensor, w1: Tensor, bn: nn.BatchNorm1d, act: str, w2: Tensor, rows: PointRows
+) -> Tensor:
+    """``act(bn(x @ w1.T)) @ w2.T`` over the dense rows that ``rows`` stands for.
+
+    x: (U, C_in); w1: (H, C_in); bn: BatchNorm1d(H); act: ``relu`` or ``gelu``; w2: (C_out, H).
+    In training (or without running statistics) the statistics are those of the dense rows, and the
+    running statistics are updated as ``nn.BatchNorm1d`` updates them; in eval the BatchNorm is
+    folded into ``w1``.
+    """
+    use_batch = bn.training or bn.running_mean is None
+    if not use_batch:
+        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+        shift = bn.bias - bn.running_mean * scale
+        pre = torch.addmm(shift, x, (w1 * scale.unsqueeze(1)).T)
+        return _act_forward(pre, act) @ w2.T
+    n = rows.num_dense
+    if n <= 1:
+        raise ValueError(f"Expected more than 1 value per channel when training, got input size {n}")
+    y = x @ w1.T
+    out, mean, var = _BatchNormActLinear.apply(y, rows.weight, n, bn.weight, bn.bias, w2, bn.eps, act)
+    if bn.training and bn.track_running_stats:
+        with torch.no_grad():
+            bn.num_batches_tracked.add_(1)
+            f = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+            bn.running_mean.mul_(1.0 - f).add_(mean, alpha=f)
+            bn.running_var.mul_(1.0 - f).add_(var * (n / (n - 1)), alpha=f)
+    return out
+
+
+def segment_softmax_sum(logits: Tensor, values: Tensor, rows: PointRows) -> Tensor:
+    """Per ROI and column, ``Σ_j softmax_j(logits) · values_j`` over the ROI's dense points.
+
+    logits: (U, H); values: (U, H, E) (column h of the logits weighs the E values of group h).
+    Returns (R, H, E).
+    """
+    u, h = logits.shape
+    r = rows.num_rois
+    if rows.uniform is not None:
+        m = rows.uniform
+        s = torch.softmax(logits.view(r, m, h), dim=1)
+        return (s.unsqueeze(-1) * values.view(r, m, h, -1)).sum(1)
+    idx = rows.roi.unsqueeze(1).expand(u, h)
+    with torch.no_grad():  # softmax does not depend on the shift; it only keeps exp() finite
+        top = logits.new_full((r, h), float("-inf")).scatter_reduce_(0, idx, logits, "amax")
+    e = torch.exp(logits - top.index_select(0, rows.roi))
+    if rows.weight is not None:
+        e = e * rows.weight.unsqueeze(1)
+    den = logits.new_zeros((r, h)).index_add_(0, rows.roi, e)
+    num = values.new_zeros((r, h, values.shape[-1])).index_add_(0, rows.roi, e.unsqueeze(-1) * values)
+    return num / den.unsqueeze(-1)
