@@ -18,15 +18,18 @@ __all__ = ["VectorAttention", "MultiHeadAttention", "ATTENTION_TYPES"]
 ATTENTION_TYPES = ("vector", "multihead")
 
 
-def _keys_values(key: nn.Linear, value: nn.Linear, rows: PointRows) -> tuple[Tensor, Tensor]:
-    """ψ(f) and α(f) of every row, (U, d) each; with ``rows.projection`` P the products ψP and αP
-    (d x C) are applied to the raw features, which is cheaper than projecting them first when C < d."""
-    w = torch.cat([key.weight, value.weight])
-    if rows.projection is not None:
-        w = w @ rows.projection
-    kv = rows.features @ w.T
-    d = key.weight.shape[0]
-    return kv[:, :d], kv[:, d:]
+def _effective(weight: Tensor, rows: PointRows) -> Tensor:
+    """A projection of the rows' features: with ``rows.projection`` P the product ``weight @ P`` (d x C),
+    applied to the raw features, which is cheaper than projecting them to d first when C < d."""
+    return weight if rows.projection is None else weight @ rows.projection
+
+
+def _add_per_roi_(t: Tensor, per_roi: Tensor, rows: PointRows) -> Tensor:
+    """``t[u] += per_roi[rows.roi[u]]`` in place; t: (U, E), per_roi: (R, E)."""
+    if rows.uniform is not None:
+        t.view(rows.num_rois, rows.uniform, -1).add_(per_roi.unsqueeze(1))
+        return t
+    return t.add_(per_roi.index_select(0, rows.roi))
 
 
 class VectorAttention(nn.Module):
@@ -55,11 +58,15 @@ class VectorAttention(nn.Module):
 
     def forward_rows(self, roi: Tensor, rows: PointRows, zeta: Tensor | None) -> Tensor:
         """roi: (R, d); rows: the points; zeta: (U, d) per row or None. Returns (R, d)."""
-        k, v = _keys_values(self.key, self.value, rows)
-        rel = self.query(roi).index_select(0, rows.roi) - k
-        if zeta is not None:
-            rel = rel + zeta
-            v = v + zeta
+        x = rows.features
+        wk, wv = _effective(self.key.weight, rows), _effective(self.value.weight, rows)
+        q = self.query(roi)
+        if zeta is None:
+            rel = _add_per_roi_(x @ -wk.T, q, rows)
+            v = x @ wv.T
+        else:  # the sums with ζ ride on the matmuls
+            rel = _add_per_roi_(torch.addmm(zeta, x, wk.T, alpha=-1.0), q, rows)
+            v = torch.addmm(zeta, x, wv.T)
         l1, bn, _, l2 = self.weight_mlp
         logits = bn_act_linear(rel, l1.weight, bn, "relu", l2.weight, rows)
         return segment_softmax_sum(logits, v.unsqueeze(-1), rows).squeeze(-1)
@@ -92,11 +99,18 @@ class MultiHeadAttention(nn.Module):
         """roi: (R, d); rows: the points; zeta: (U, d) per row or None. Returns (R, d)."""
         r, d = roi.shape
         h, dh = self.heads, d // self.heads
-        k, v = _keys_values(self.key, self.value, rows)
-        if zeta is not None:
-            k = k - zeta
-            v = v + zeta
+        x = rows.features
+        wk, wv = _effective(self.key.weight, rows), _effective(self.value.weight, rows)
+        if zeta is None:
+            k, v = x @ wk.T, x @ wv.T
+        else:
+            k = torch.addmm(zeta, x, wk.T, beta=-1.0)  # ψ(f) - ζ
+            v = torch.addmm(zeta, x, wv.T)
         u = k.shape[0]
-        q = self.query(roi).index_select(0, rows.roi)
-        logits = (q * k).view(u, h, dh).sum(-1) / math.sqrt(dh)  # (U, H)
+        q = self.query(roi) / math.sqrt(dh)
+        if rows.uniform is not None:
+            m = rows.uniform
+            logits = (k.view(r, m, h, dh) * q.view(r, 1, h, dh)).sum(-1).view(u, h)
+        else:
+            logits = (k * q.index_select(0, rows.roi)).view(u, h, dh).sum(-1)  # (U, H)
         return segment_softmax_sum(logits, v.view(u, h, dh), rows).reshape(r, d)

@@ -64,12 +64,6 @@ def _act_forward(pre: Tensor, act: str) -> Tensor:
     return torch.relu_(pre) if act == "relu" else torch.nn.functional.gelu(pre)
 
 
-def _act_backward(grad: Tensor, pre: Tensor, act: str) -> Tensor:
-    if act == "relu":
-        return grad.masked_fill_(pre <= 0, 0.0)
-    return torch.ops.aten.gelu_backward(grad, pre)
-
-
 def _weighted_mean_var(y: Tensor, weight: Tensor | None, n: int) -> tuple[Tensor, Tensor]:
     """Per-column mean and biased variance of the dense rows (two passes, as BatchNorm)."""
     if weight is None:
@@ -82,7 +76,11 @@ def _weighted_mean_var(y: Tensor, weight: Tensor | None, n: int) -> tuple[Tensor
 
 
 class _BatchNormActLinear(torch.autograd.Function):
-    """``act(BatchNorm_train(y)) @ w2.T`` with weighted batch statistics; saves y, not its images."""
+    """``act(BatchNorm_train(y)) @ w2.T`` with weighted batch statistics; saves y, not its images.
+
+    Every (U, H) pass is written out so that backward reads and writes as few of them as it can:
+    BatchNorm in train mode is ``pre = y·s + t`` with per-column s = γ·rstd, t = β - mean·s.
+    """
 
     @staticmethod
     def forward(ctx, y, weight, n, gamma, beta, w2, eps, act):
@@ -101,27 +99,32 @@ class _BatchNormActLinear(torch.autograd.Function):
     def backward(ctx, grad_out, _gm, _gv):
         y, weight, mean, rstd, gamma, beta, w2 = ctx.saved_tensors
         n, act = ctx.n, ctx.act
-        xhat = (y - mean) * rstd
-        pre = torch.addcmul(beta, xhat, gamma)
-        g = torch.relu(pre) if act == "relu" else torch.nn.functional.gelu(pre)
+        scale = gamma * rstd
+        pre = torch.addcmul(beta - mean * scale, y, scale)
+        dg = grad_out @ w2
+        if act == "relu":
+            dpre = torch.ops.aten.threshold_backward(dg, pre, 0.0)
+            g = pre.relu_()
+        else:
+            dpre = torch.ops.aten.gelu_backward(dg, pre)
+            g = torch.nn.functional.gelu(pre)
+        del dg, pre
         grad_w2 = grad_out.T @ g if ctx.needs_input_grad[5] else None
         del g
-        dpre = _act_backward(grad_out @ w2, pre, act)
-        del pre
         grad_beta = dpre.sum(0)
-        grad_gamma = (dpre * xhat).sum(0)
+        # Σ dpre·x̂ with x̂ = (y - mean)·rstd, without forming x̂
+        grad_gamma = ((dpre * y).sum(0) - mean * grad_beta) * rstd
         grad_y = None
         if ctx.needs_input_grad[0]:
-            # dense rows: dy_j = γ·rstd·(g_j - mean(g) - x̂_j·mean(g·x̂)); a row standing for w copies
-            # receives the sum over its copies, and its upstream grad is already that sum.
-            k = gamma * rstd
-            a = grad_beta / n
-            b = grad_gamma / n
-            if weight is None:
-                grad_y = (dpre - a).sub_(xhat.mul_(b)).mul_(k)
-            else:
-                w = weight.unsqueeze(1)
-                grad_y = (dpre - w * a).sub_(xhat.mul_(b).mul_(w)).mul_(k)
+            # dense rows: dy_j = s·(g_j - mean(g) - x̂_j·mean(g·x̂)) with s = γ·rstd; a row standing for
+            # w copies receives the sum over its copies (its upstream grad already is that sum):
+            # dy = s·dpre - w·(c1 + c2·y), c2 = s·rstd·mean(g·x̂), c1 = s·mean(g) - c2·mean.
+            c2 = scale * rstd * (grad_gamma / n)
+            c1 = scale * (grad_beta / n) - c2 * mean
+            t = torch.addcmul(c1, y, c2)
+            if weight is not None:
+                t.mul_(weight.unsqueeze(1))
+            grad_y = torch.addcmul(t.neg_(), dpre, scale)
         return (
             grad_y,
             None,
@@ -164,6 +167,39 @@ def bn_act_linear(
     return out
 
 
+class _SegmentSoftmaxSum(torch.autograd.Function):
+    """Softmax over each ROI's rows (weighted by multiplicity) and the weighted sum of the values;
+    saves the softmax weights and the values only."""
+
+    @staticmethod
+    def forward(ctx, logits, values, roi, weight, r):
+        u, h = logits.shape
+        # softmax does not depend on the shift; it only keeps exp() finite
+        top = logits.new_full((r, h), float("-inf"))
+        top.scatter_reduce_(0, roi.unsqueeze(1).expand(u, h), logits, "amax")
+        e = (logits - top.index_select(0, roi)).exp_()
+        if weight is not None:
+            e.mul_(weight.unsqueeze(1))
+        den = logits.new_zeros((r, h)).index_add_(0, roi, e)
+        s = e.div_(den.index_select(0, roi))
+        out = values.new_zeros((r, h, values.shape[-1])).index_add_(0, roi, s.unsqueeze(-1) * values)
+        ctx.save_for_backward(s, values, roi, out)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        s, values, roi, out = ctx.saved_tensors
+        g_rows = grad_out.index_select(0, roi)  # (U, H, E)
+        grad_values = s.unsqueeze(-1) * g_rows if ctx.needs_input_grad[1] else None
+        grad_logits = None
+        if ctx.needs_input_grad[0]:
+            # d out / d logit_i = s_i (v_i - out): Σ_E g·v per row minus Σ_E g·out per ROI
+            per_roi = (grad_out * out).sum(-1)
+            grad_logits = (g_rows.mul_(values).sum(-1) - per_roi.index_select(0, roi)).mul_(s)
+        return grad_logits, grad_values, None, None, None
+
+
 def segment_softmax_sum(logits: Tensor, values: Tensor, rows: PointRows) -> Tensor:
     """Per ROI and column, ``Σ_j softmax_j(logits) · values_j`` over the ROI's dense points.
 
@@ -176,12 +212,4 @@ def segment_softmax_sum(logits: Tensor, values: Tensor, rows: PointRows) -> Tens
         m = rows.uniform
         s = torch.softmax(logits.view(r, m, h), dim=1)
         return (s.unsqueeze(-1) * values.view(r, m, h, -1)).sum(1)
-    idx = rows.roi.unsqueeze(1).expand(u, h)
-    with torch.no_grad():  # softmax does not depend on the shift; it only keeps exp() finite
-        top = logits.new_full((r, h), float("-inf")).scatter_reduce_(0, idx, logits, "amax")
-    e = torch.exp(logits - top.index_select(0, rows.roi))
-    if rows.weight is not None:
-        e = e * rows.weight.unsqueeze(1)
-    den = logits.new_zeros((r, h)).index_add_(0, rows.roi, e)
-    num = values.new_zeros((r, h, values.shape[-1])).index_add_(0, rows.roi, e.unsqueeze(-1) * values)
-    return num / den.unsqueeze(-1)
+    return _SegmentSoftmaxSum.apply(logits, values, rows.roi, rows.weight, r)
