@@ -7,6 +7,7 @@ gradients, running statistics), explicitly repeated rows for the multiplicity we
 
 from __future__ import annotations
 
+from dataclasses import replace
 from types import SimpleNamespace
 
 import pytest
@@ -14,9 +15,10 @@ import torch
 from torch import nn
 
 from apro3d.roi_refiners import PoolSource, RoiFeatureEncoder
+from apro3d.roi_refiners.attention_module import AttentionModule
 from apro3d.roi_refiners.point_rows import PointRows, bn_act_linear, dense_rows, segment_softmax_sum
 from apro3d.roi_refiners.pooling import PooledPoints
-from apro3d.roi_refiners.position_encoding import position_mlp_input
+from apro3d.roi_refiners.position_encoding import position_mlp_input, position_mlp_terms
 from apro3d.roi_refiners.roi_feature_encoder import distinct_rows
 
 from .conftest import small_config
@@ -249,3 +251,30 @@ def test_fused_operators_pass_gradcheck(act):
 
     params = [p.detach().clone().requires_grad_(True) for p in (mlp[0].weight, bn.weight, bn.bias, mlp[3].weight)]
     assert torch.autograd.gradcheck(f, (x, *params), eps=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["center", "center_and_vertices", "vertices"])
+def test_compact_position_terms_equal_the_full_input(mode):
+    g = torch.Generator().manual_seed(5)
+    empty = torch.tensor([False, True, False])
+    pts = torch.randn(3, 4, 3, generator=g, dtype=torch.float64) * (~empty).double().view(-1, 1, 1)
+    sizes = torch.rand(3, 3, generator=g, dtype=torch.float64) + 0.5
+    full = position_mlp_input(pts, sizes, empty, mode)
+    per_point, tile, per_roi = position_mlp_terms(pts, sizes, empty, mode)
+    rebuilt = per_point.repeat(1, 1, tile) + (0.0 if per_roi is None else per_roi.unsqueeze(1))
+    torch.testing.assert_close(rebuilt, full, rtol=0, atol=1e-15)
+    # and the module gives the same values and gradients from either form, in training
+    torch.manual_seed(0)
+    a = AttentionModule(8, 16, full.shape[-1], drop_path=0.0).double().train()
+    b = AttentionModule(8, 16, full.shape[-1], drop_path=0.0).double().train()
+    b.load_state_dict(a.state_dict())
+    roi = torch.randn(3, 8, generator=g, dtype=torch.float64)
+    feats = torch.randn(3, 4, 8, generator=g, dtype=torch.float64)
+    rows = replace(dense_rows(feats, per_point), position_tile=tile, position_roi=per_roi)
+    out_a = a(roi, feats, full)
+    out_b = b.forward_rows(roi, rows)
+    torch.testing.assert_close(out_b, out_a, rtol=1e-10, atol=1e-12)
+    out_a.square().sum().backward()
+    out_b.square().sum().backward()
+    for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
+        torch.testing.assert_close(pb.grad, pa.grad, rtol=1e-9, atol=1e-11)

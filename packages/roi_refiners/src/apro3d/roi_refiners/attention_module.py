@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from .attention import ATTENTION_TYPES, MultiHeadAttention, VectorAttention
-from .point_rows import PointRows, bn_act_linear, dense_rows
+from .point_rows import PointRows, dense_rows, position_mlp
 
 __all__ = ["AttentionModule", "DropPath"]
 
@@ -81,7 +81,6 @@ class AttentionModule(nn.Module):
         if self.position_mlp is not None:
             if rows.position is None:
                 raise ValueError("position: this module has a position MLP and needs its input, got None")
-            l1, bn, _, l2 = self.position_mlp
-            zeta = bn_act_linear(rows.position, l1.weight, bn, "gelu", l2.weight, rows)
+            zeta = position_mlp(self.position_mlp, rows)
         roi = roi + self.drop_path(self.attention.forward_rows(self.norm_attention(roi), rows, zeta))
         return roi + self.drop_path(self.mlp(self.norm_mlp(roi)))

@@ -81,7 +81,12 @@ class AllAtOnceScheme(nn.Module):
 def concat_rows(parts: Sequence[PointRows]) -> PointRows:
     """The rows of several sources of the same ROIs as one set (projected to d_a first)."""
     feats = [p.features if p.projection is None else p.features @ p.projection.T for p in parts]
-    pos = None if parts[0].position is None else torch.cat([p.position for p in parts])
+    pos, tile = None, parts[0].position_tile
+    if parts[0].position is not None:
+        if len({p.position_tile for p in parts}) == 1 and all(p.position_roi is None for p in parts):
+            pos = torch.cat([p.position for p in parts])
+        else:  # per-ROI terms differ between sources (emptiness is per source): spell the input out
+            pos, tile = torch.cat([_full_position(p) for p in parts]), 1
     weights = None
     if any(p.weight is not None for p in parts):
         weights = torch.cat(
@@ -95,4 +100,10 @@ def concat_rows(parts: Sequence[PointRows]) -> PointRows:
         num_rois=parts[0].num_rois,
         num_dense=sum(p.num_dense for p in parts),
         uniform=None,
+        position_tile=tile,
     )
+
+
+def _full_position(rows: PointRows) -> Tensor:
+    pos = rows.position.repeat(1, rows.position_tile)
+    return pos if rows.position_roi is None else pos + rows.position_roi.index_select(0, rows.roi)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-__all__ = ["PointRows", "dense_rows", "bn_act_linear", "segment_softmax_sum"]
+__all__ = ["PointRows", "dense_rows", "bn_act_linear", "position_mlp", "segment_softmax_sum"]
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,8 @@ class PointRows:
     num_dense: int
     uniform: int | None
     projection: Tensor | None = None
+    position_tile: int = 1
+    position_roi: Tensor | None = None
 
 
 def dense_rows(points: Tensor, position: Tensor | None, projection: Tensor | None = None) -> PointRows:
@@ -60,6 +62,13 @@ def dense_rows(points: Tensor, position: Tensor | None, projection: Tensor | Non
 
 
 # --------------------------------------------------------------------------------------------------
+def _add_per_roi(t: Tensor, per_roi: Tensor, rows: PointRows) -> Tensor:
+    """``t[u] + per_roi[rows.roi[u]]``; t: (U, E), per_roi: (R, E)."""
+    if rows.uniform is not None:
+        return (t.view(rows.num_rois, rows.uniform, -1) + per_roi.unsqueeze(1)).view(t.shape)
+    return t + per_roi.index_select(0, rows.roi)
+
+
 def _act_forward(pre: Tensor, act: str) -> Tensor:
     return torch.relu_(pre) if act == "relu" else torch.nn.functional.gelu(pre)
 
@@ -138,11 +147,18 @@ class _BatchNormActLinear(torch.autograd.Function):
 
 
 def bn_act_linear(
-    x: Tensor, w1: Tensor, bn: nn.BatchNorm1d, act: str, w2: Tensor, rows: PointRows
+    x: Tensor,
+    w1: Tensor,
+    bn: nn.BatchNorm1d,
+    act: str,
+    w2: Tensor,
+    rows: PointRows,
+    roi_term: Tensor | None = None,
 ) -> Tensor:
-    """``act(bn(x @ w1.T)) @ w2.T`` over the dense rows that ``rows`` stands for.
+    """``act(bn(x @ w1.T + roi_term[roi])) @ w2.T`` over the dense rows that ``rows`` stands for.
 
-    x: (U, C_in); w1: (H, C_in); bn: BatchNorm1d(H); act: ``relu`` or ``gelu``; w2: (C_out, H).
+    x: (U, C_in); w1: (H, C_in); bn: BatchNorm1d(H); act: ``relu`` or ``gelu``; w2: (C_out, H);
+    roi_term: (R, H) added to every row of an ROI, or None.
     In training (or without running statistics) the statistics are those of the dense rows, and the
     running statistics are updated as ``nn.BatchNorm1d`` updates them; in eval the BatchNorm is
     folded into ``w1``.
@@ -152,11 +168,15 @@ def bn_act_linear(
         scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
         shift = bn.bias - bn.running_mean * scale
         pre = torch.addmm(shift, x, (w1 * scale.unsqueeze(1)).T)
+        if roi_term is not None:
+            pre = _add_per_roi(pre, roi_term * scale, rows)
         return _act_forward(pre, act) @ w2.T
     n = rows.num_dense
     if n <= 1:
         raise ValueError(f"Expected more than 1 value per channel when training, got input size {n}")
     y = x @ w1.T
+    if roi_term is not None:
+        y = _add_per_roi(y, roi_term, rows)
     out, mean, var = _BatchNormActLinear.apply(y, rows.weight, n, bn.weight, bn.bias, w2, bn.eps, act)
     if bn.training and bn.track_running_stats:
         with torch.no_grad():
@@ -165,6 +185,17 @@ def bn_act_linear(
             bn.running_mean.mul_(1.0 - f).add_(mean, alpha=f)
             bn.running_var.mul_(1.0 - f).add_(var * (n / (n - 1)), alpha=f)
     return out
+
+
+def position_mlp(mlp: nn.Sequential, rows: PointRows) -> Tensor:
+    """ζ of every row: the position MLP ``Linear (no bias), BatchNorm1d, GELU, Linear (no bias)`` on the
+    input that ``rows.position`` (with its tile and per-ROI term) stands for. Returns (U, d)."""
+    l1, bn, _, l2 = mlp
+    w1 = l1.weight
+    roi_term = None if rows.position_roi is None else rows.position_roi @ w1.T
+    if rows.position_tile > 1:  # W·tile(p) = (Σ of W's column blocks)·p
+        w1 = w1.view(w1.shape[0], rows.position_tile, -1).sum(1)
+    return bn_act_linear(rows.position, w1, bn, "gelu", l2.weight, rows, roi_term)
 
 
 class _SegmentSoftmaxSum(torch.autograd.Function):

@@ -27,6 +27,7 @@ __all__ = [
     "roi_keypoints",
     "point_encoding",
     "position_mlp_input",
+    "position_mlp_terms",
     "position_input_dim",
 ]
 
@@ -85,3 +86,26 @@ def position_mlp_input(points: Tensor, sizes: Tensor, empty: Tensor, mode: str) 
         return enc
     key = (-roi_keypoints(sizes)).reshape(-1, 1, 27)  # e(centre) = 0 - k_i
     return key - enc
+
+
+def position_mlp_terms(
+    points: Tensor, sizes: Tensor, empty: Tensor, mode: str
+) -> tuple[Tensor, int, Tensor | None] | None:
+    """:func:`position_mlp_input` as ``tile(per_point, tile) + per_roi`` (None for ``none``).
+
+    per_point: (R, M, 3); per_roi: (R, D) or None. The 27-d encodings are affine in the point with
+    the same 3x3 block nine times: ``center_and_vertices`` = ``tile(-p, 9)`` (``-k`` for an empty ROI,
+    whose points are zero), ``vertices`` = ``keep·(tile(p, 9) - k)``; ``center`` = ``-keep·p``.
+    points: (R, M, 3) canonical (zero for empty ROIs, as pooling gives them); sizes: (R, 3); empty: (R,).
+    """
+    _check_mode(mode)
+    if mode == "none":
+        return None
+    keep = (~empty).to(points.dtype)
+    if mode == "center":
+        return -points * keep.view(-1, 1, 1), 1, None
+    corners = roi_keypoints(sizes).reshape(-1, 27)
+    if mode == "vertices":
+        return points * keep.view(-1, 1, 1), 9, -corners * keep.unsqueeze(1)
+    per_roi = -corners * (1.0 - keep).unsqueeze(1) if bool(empty.any()) else None
+    return -points * keep.view(-1, 1, 1), 9, per_roi

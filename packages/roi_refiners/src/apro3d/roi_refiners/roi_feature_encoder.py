@@ -9,7 +9,7 @@ the ROIs are first re-sampled against the ground truth (``target_sampler``) and 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import Tensor, nn
@@ -30,7 +30,7 @@ from .multi_scale import SCHEMES, AllAtOnceScheme, SequentialScheme
 from .point_head import AuxiliaryPointHead, AuxiliaryPointHeadConfig
 from .point_rows import PointRows, dense_rows
 from .pooling import PooledPoints, pool_points
-from .position_encoding import POSITION_ENCODINGS, position_input_dim, position_mlp_input
+from .position_encoding import POSITION_ENCODINGS, position_input_dim, position_mlp_terms
 from .target_sampler import RoiTargetConfig, RoiTargetSampler, prepare_rois
 
 __all__ = ["PoolSource", "RoiFeatureEncoderConfig", "RoiFeatureEncoder"]
@@ -114,22 +114,31 @@ class RoiFeatureEncoderConfig:
             raise ValueError("shared_fc: expected at least one layer width, got none")
 
 
-def distinct_rows(pooled: PooledPoints, position: Tensor | None, projection: Tensor | None) -> PointRows:
+def distinct_rows(
+    pooled: PooledPoints,
+    position: Tensor | tuple[Tensor, int, Tensor | None] | None,
+    projection: Tensor | None,
+) -> PointRows:
     """The pooled points as rows: with the cyclic layout of ``pool_points``, only the distinct slots
     of each ROI (``min(count, M)``, one for an empty ROI), weighted by how often they occur.
 
-    position: (R, M, D) position MLP input or None; projection: (d, C) source projection weight.
+    position: the position MLP input, (R, M, D), or its terms ``(per_point (R, M, D'), tile, per_roi
+    (R, D) or None)`` as ``position_mlp_terms`` gives them, or None; projection: (d, C) source
+    projection weight.
     """
     feats = pooled.features
     r, m, _ = feats.shape
+    tile, pos_roi = 1, None
+    if isinstance(position, tuple):
+        position, tile, pos_roi = position
     distinct = pooled.count.clamp(1, m)
     if not pooled.cyclic or r == 0 or bool((distinct == m).all()):
-        return dense_rows(feats, position, projection)
+        return replace(dense_rows(feats, position, projection), position_tile=tile, position_roi=pos_roi)
     roi = torch.repeat_interleave(torch.arange(r, device=feats.device), distinct)
     first = torch.cumsum(distinct, 0) - distinct
     slot = torch.arange(roi.shape[0], device=feats.device) - first.index_select(0, roi)
-    per_roi = distinct.index_select(0, roi)
-    weight = torch.div(m - 1 - slot, per_roi, rounding_mode="floor") + 1
+    period = distinct.index_select(0, roi)
+    weight = torch.div(m - 1 - slot, period, rounding_mode="floor") + 1
     return PointRows(
         features=feats[roi, slot],
         position=None if position is None else position[roi, slot],
@@ -139,6 +148,8 @@ def distinct_rows(pooled: PooledPoints, position: Tensor | None, projection: Ten
         num_dense=r * m,
         uniform=None,
         projection=projection,
+        position_tile=tile,
+        position_roi=pos_roi,
     )
 
 
@@ -228,7 +239,7 @@ class RoiFeatureEncoder(nn.Module):
         inputs = {}
         for src, proj in zip(cfg.sources, self.source_projections, strict=True):
             p = pooled[src.name]
-            pos = position_mlp_input(p.xyz, roi_sizes, p.empty, cfg.position_encoding)
+            pos = position_mlp_terms(p.xyz, roi_sizes, p.empty, cfg.position_encoding)
             inputs[src.name] = distinct_rows(p, pos, proj.weight)
         roi = self.class_embedding(roi_labels)
         return self.scheme(roi, inputs)
