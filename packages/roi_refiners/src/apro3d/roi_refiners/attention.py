@@ -11,9 +11,25 @@ import math
 import torch
 from torch import Tensor, nn
 
+from .point_rows import PointRows, bn_act_linear, dense_rows, segment_softmax_sum
+
 __all__ = ["VectorAttention", "MultiHeadAttention", "ATTENTION_TYPES"]
 
 ATTENTION_TYPES = ("vector", "multihead")
+
+
+def _effective(weight: Tensor, rows: PointRows) -> Tensor:
+    """A projection of the rows' features: with ``rows.projection`` P the product ``weight @ P`` (d x C),
+    applied to the raw features, which is cheaper than projecting them to d first when C < d."""
+    return weight if rows.projection is None else weight @ rows.projection
+
+
+def _add_per_roi_(t: Tensor, per_roi: Tensor, rows: PointRows) -> Tensor:
+    """``t[u] += per_roi[rows.roi[u]]`` in place; t: (U, E), per_roi: (R, E)."""
+    if rows.uniform is not None:
+        t.view(rows.num_rois, rows.uniform, -1).add_(per_roi.unsqueeze(1))
+        return t
+    return t.add_(per_roi.index_select(0, rows.roi))
 
 
 class VectorAttention(nn.Module):
@@ -36,16 +52,24 @@ class VectorAttention(nn.Module):
 
     def forward(self, roi: Tensor, points: Tensor, zeta: Tensor | None) -> Tensor:
         """roi: (R, d); points: (R, M, d); zeta: (R, M, d) or None. Returns (R, d)."""
+        r, m, d = points.shape
+        z = None if zeta is None else zeta.reshape(r * m, d)
+        return self.forward_rows(roi, dense_rows(points, None), z)
+
+    def forward_rows(self, roi: Tensor, rows: PointRows, zeta: Tensor | None) -> Tensor:
+        """roi: (R, d); rows: the points; zeta: (U, d) per row or None. Returns (R, d)."""
+        x = rows.features
+        wk, wv = _effective(self.key.weight, rows), _effective(self.value.weight, rows)
         q = self.query(roi)
-        k = self.key(points)
-        v = self.value(points)
-        rel = q.unsqueeze(1) - k
-        if zeta is not None:
-            rel = rel + zeta
-            v = v + zeta
-        r, m, d = rel.shape
-        logits = self.weight_mlp(rel.reshape(r * m, d)).reshape(r, m, d)
-        return (torch.softmax(logits, dim=1) * v).sum(dim=1)
+        if zeta is None:
+            rel = _add_per_roi_(x @ -wk.T, q, rows)
+            v = x @ wv.T
+        else:  # the sums with ζ ride on the matmuls
+            rel = _add_per_roi_(torch.addmm(zeta, x, wk.T, alpha=-1.0), q, rows)
+            v = torch.addmm(zeta, x, wv.T)
+        l1, bn, _, l2 = self.weight_mlp
+        logits = bn_act_linear(rel, l1.weight, bn, "relu", l2.weight, rows)
+        return segment_softmax_sum(logits, v.unsqueeze(-1), rows).squeeze(-1)
 
 
 class MultiHeadAttention(nn.Module):
@@ -66,16 +90,27 @@ class MultiHeadAttention(nn.Module):
         self.value = nn.Linear(dim, dim, bias=False)
 
     def forward(self, roi: Tensor, points: Tensor, zeta: Tensor | None) -> Tensor:
+        """roi: (R, d); points: (R, M, d); zeta: (R, M, d) or None. Returns (R, d)."""
         r, m, d = points.shape
+        z = None if zeta is None else zeta.reshape(r * m, d)
+        return self.forward_rows(roi, dense_rows(points, None), z)
+
+    def forward_rows(self, roi: Tensor, rows: PointRows, zeta: Tensor | None) -> Tensor:
+        """roi: (R, d); rows: the points; zeta: (U, d) per row or None. Returns (R, d)."""
+        r, d = roi.shape
         h, dh = self.heads, d // self.heads
-        q = self.query(roi).view(r, 1, h, dh)
-        k = self.key(points)
-        v = self.value(points)
-        if zeta is not None:
-            k = k - zeta
-            v = v + zeta
-        k = k.view(r, m, h, dh)
-        v = v.view(r, m, h, dh)
-        logits = (q * k).sum(-1) / math.sqrt(dh)  # (R, M, H)
-        w = torch.softmax(logits, dim=1).unsqueeze(-1)
-        return (w * v).sum(dim=1).reshape(r, d)
+        x = rows.features
+        wk, wv = _effective(self.key.weight, rows), _effective(self.value.weight, rows)
+        if zeta is None:
+            k, v = x @ wk.T, x @ wv.T
+        else:
+            k = torch.addmm(zeta, x, wk.T, beta=-1.0)  # ψ(f) - ζ
+            v = torch.addmm(zeta, x, wv.T)
+        u = k.shape[0]
+        q = self.query(roi) / math.sqrt(dh)
+        if rows.uniform is not None:
+            m = rows.uniform
+            logits = (k.view(r, m, h, dh) * q.view(r, 1, h, dh)).sum(-1).view(u, h)
+        else:
+            logits = (k * q.index_select(0, rows.roi)).view(u, h, dh).sum(-1)  # (U, H)
+        return segment_softmax_sum(logits, v.view(u, h, dh), rows).reshape(r, d)
