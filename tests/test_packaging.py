@@ -5,7 +5,10 @@ from __future__ import annotations
 import ast
 import importlib.metadata as md
 import re
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
 from pathlib import Path
 
 import pytest
