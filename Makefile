@@ -1,27 +1,34 @@
 # Two entry points for a newcomer: `make demo` and `make test`.
 # Each bootstraps .venv idempotently: the stamp is rebuilt only when a pyproject or the
-# constraints change.
+# constraints change. Supported: CPython 3.10-3.13 on Linux x86_64 (checked first, before any install).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.apro3d-installed
 PROJECTS := packages/box_ops packages/datasets3d packages/voxel_backbones packages/roi_refiners apps
 PYPROJECTS := $(addsuffix /pyproject.toml,$(PROJECTS))
+PIP := $(PY) -m pip install -q --disable-pip-version-check -c constraints.txt
 
 .PHONY: demo test lint bench venv
 
 venv: $(STAMP)
 
-$(STAMP): constraints.txt $(PYPROJECTS)
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt pip setuptools wheel
-	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt \
+$(STAMP): constraints.txt $(PYPROJECTS) tools/check_python.py
+	@if test -x $(PY); then $(PY) tools/check_python.py; else $(PYTHON) tools/check_python.py; fi
+	@echo "apro3d: [1/3] creating $(VENV) with $$($(PYTHON) -c 'import sys; print(sys.executable)')"
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@echo "apro3d: [2/3] pinned pip, setuptools, wheel"
+	@$(PIP) pip setuptools wheel
+	@echo "apro3d: [3/3] the five projects (editable, with test extras) and ruff; the first time this" \
+		"downloads torch and spconv (up to a few GB where pip takes torch's CUDA build)"
+	@$(PIP) ruff \
 		-e 'packages/box_ops[test]' \
 		-e 'packages/datasets3d[test]' \
 		-e 'packages/voxel_backbones[test]' \
 		-e 'packages/roi_refiners[test]' \
 		-e 'apps[test]'
-	touch $(STAMP)
+	@touch $(STAMP)
+	@echo "apro3d: $(VENV) ready"
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -5,13 +5,14 @@ from __future__ import annotations
 import ast
 import importlib.metadata as md
 import re
+from pathlib import Path
+
+import pytest
+
 try:
     import tomllib
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
-from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {

@@ -82,7 +82,8 @@ def test_residual_round_trip(seed, sincos, extra, kind_dtype):
     np.testing.assert_allclose(back, boxes, rtol=rtol, atol=rtol * 40)
     # and encode(decode(c)) == c for arbitrary codes
     free_codes = rng.normal(size=(2, 5, coder.code_size))
-    free_codes[..., 3:6] = np.clip(free_codes[..., 3:6], 0.1 - MAX_LOG_SIZE_RATIO, MAX_LOG_SIZE_RATIO - 0.1)  # inside the cap
+    # inside the cap
+    free_codes[..., 3:6] = np.clip(free_codes[..., 3:6], 0.1 - MAX_LOG_SIZE_RATIO, MAX_LOG_SIZE_RATIO - 0.1)
     free = to(free_codes, kind, dtype)
     if sincos:
         return  # a (cos, sin) pair off the unit circle is projected by atan2: not invertible
