@@ -7,7 +7,10 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.apro3d-installed
 PROJECTS := packages/box_ops packages/datasets3d packages/voxel_backbones packages/roi_refiners apps
 PYPROJECTS := $(addsuffix /pyproject.toml,$(PROJECTS))
-PIP := $(PY) -m pip install -q --disable-pip-version-check -c constraints.txt
+# setuptools prints a ten-line notice per editable project ("Editable installation"); it says nothing
+# that applies here (src layout), so the bootstrap silences it and prints its own steps instead.
+PIP := PYTHONWARNINGS='ignore:Editable installation' $(PY) -m pip install -q --disable-pip-version-check \
+	-c constraints.txt
 
 .PHONY: demo test lint bench venv
 
