@@ -59,7 +59,9 @@ def _python_backward_path(monkeypatch):
 def test_cpu_backward_fails_without_shim_on_python_path(monkeypatch):
     ops = _python_backward_path(monkeypatch)
     monkeypatch.setattr(ops, "indice_conv_backward", ops.indice_conv_backward.original)
-    with pytest.raises(AssertionError, match="CUDA"):
+    # torch's CPU build asserts "Torch not compiled with CUDA enabled"; its CUDA build (PyPI's default wheel)
+    # on a machine without a GPU raises RuntimeError "Found no NVIDIA driver"
+    with pytest.raises((AssertionError, RuntimeError), match="CUDA|NVIDIA driver"):
         _grads()
 
 
