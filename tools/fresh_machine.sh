@@ -14,7 +14,7 @@
 #   --until venv stop after `make venv` (with --tests PATHS: then run pytest on those paths only)
 #
 # Needs root and debootstrap (apt-get install debootstrap). The clone is fresh each run (the root's
-# /work/apro3d is replaced); pip's cache inside the root is kept, so a rerun does not download torch again.
+# /work/apro3d is replaced), so each run downloads torch and spconv again (about 3 GB, minutes).
 # Locally added CA certificates (/usr/local/share/ca-certificates) are copied in, so a TLS proxy that
 # the host trusts is trusted inside too. Nothing outside the root is visible inside it.
 set -euo pipefail
