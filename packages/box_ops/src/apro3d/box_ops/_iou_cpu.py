@@ -11,7 +11,11 @@ corners against A's four sides (Sutherland-Hodgman) and takes the shoelace area.
 A's centre keeps the coordinates at the size of the boxes, so 1 cm boxes 70 m from the origin keep
 their digits.
 
-Importing this module compiles nothing; kernels compile on first call (cached on disk).
+Importing this module compiles nothing; kernels compile on first call (cached on disk). The helpers
+are plain ``njit`` functions called by the kernels (LLVM inlines them when it optimises the
+kernel), not ``inline="always"``: numba's own inlining copies and re-types a helper's IR at every
+call site, which made the first compile of ``iou_bev`` several times slower. Small calls run
+the serial kernels, whose compile is much cheaper than that of the ``parallel=True`` ones.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ _REL_SLACK = 1e-12
 _ABS_SLACK = 1e-12
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def rect_inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py):
     """Area of A ∩ B for A = [-ahx, ahx] x [-ahy, ahy] and B centred at (tx, ty) in A's frame,
     turned by the angle with cosine ``c`` and sine ``s`` relative to A, half sizes (bhx, bhy).
@@ -123,7 +127,7 @@ def rect_inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py):
     return inter
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def rect_inter_upper_bound(tx, ty, c, s, ahx, ahy, bhx, bhy):
     """Cheap upper bound of the intersection area: A ∩ (B's bounding box in A's frame)."""
     ac = abs(c)
@@ -173,7 +177,7 @@ def box_params(boxes):
     return out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def pair_inter_bev(pa, i, pb, j, px, py):
     """Exact BEV intersection area of box i of params ``pa`` and box j of params ``pb``."""
     ca = pa[i, 4]
@@ -189,7 +193,7 @@ def pair_inter_bev(pa, i, pb, j, px, py):
     return rect_inter_area(tx, ty, c, s, pa[i, 2], pa[i, 3], pb[j, 2], pb[j, 3], px, py)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def pair_iou(pa, i, pb, j, use_z, px, py):
     area_a = 4.0 * pa[i, 2] * pa[i, 3]
     area_b = 4.0 * pb[j, 2] * pb[j, 3]
@@ -289,12 +293,28 @@ def iou_aligned(a, b, out, use_z):
             out[i] = pair_iou(pa, i, pb, i, use_z, px, py)
 
 
-@njit(cache=True, parallel=True)
-def iou_2d_matrix(a, b, out):
-    """Axis-aligned image boxes (x1, y1, x2, y2), continuous coordinates (no +1 pixel)."""
+@njit(cache=True)
+def iou_aligned_serial(a, b, out, use_z):
+    """Same result as ``iou_aligned`` on the calling thread, for small calls."""
     n = a.shape[0]
+    if n == 0:
+        return
+    pa = box_params(a)
+    pb = box_params(b)
+    px = np.empty((2, SCRATCH), dtype=np.float64)
+    py = np.empty((2, SCRATCH), dtype=np.float64)
+    for i in range(n):
+        out[i] = pair_iou(pa, i, pb, i, use_z, px, py)
+
+
+@njit(cache=True)
+def iou_2d_rows(a, b, out, i0, i1):
+    """Rows ``i0 <= i < i1`` of the image-box IoU matrix (the serial kernel, and one parallel task).
+
+    Axis-aligned image boxes (x1, y1, x2, y2), continuous coordinates (no +1 pixel).
+    """
     m = b.shape[0]
-    for i in prange(n):
+    for i in range(i0, i1):
         ax1 = np.float64(a[i, 0])
         ay1 = np.float64(a[i, 1])
         ax2 = np.float64(a[i, 2])
@@ -313,6 +333,13 @@ def iou_2d_matrix(a, b, out):
             inter = w * h
             area_b = (bx2 - bx1) * (by2 - by1)
             out[i, j] = min(inter / (area_a + area_b - inter), 1.0)
+
+
+@njit(cache=True, parallel=True)
+def iou_2d_matrix(a, b, out):
+    """``iou_2d_rows`` over every row, rows in parallel."""
+    for i in prange(a.shape[0]):
+        iou_2d_rows(a, b, out, i, i + 1)
 
 
 @njit(cache=True)

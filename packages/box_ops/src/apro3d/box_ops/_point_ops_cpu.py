@@ -33,7 +33,7 @@ _LEAF = 32  # points per leaf of the FPS index
 _GROUP = 16  # leaves per group
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _spread3(v):
     """The 10 low bits of v spaced three apart (bit k -> bit 3k)."""
     v &= 0x3FF
@@ -45,28 +45,90 @@ def _spread3(v):
 
 
 @numba.njit(cache=True)
+def _min_max(a, i0, i1):
+    """(min, max) of ``a[i0:i1]`` (i1 > i0), the first of equal values kept, as numpy's min / max.
+
+    A plain loop instead of ``a.min()``: numba's reductions each add seconds to the first compile.
+    """
+    lo = a[i0]
+    hi = a[i0]
+    for i in range(i0 + 1, i1):
+        v = a[i]
+        if v < lo:
+            lo = v
+        if v > hi:
+            hi = v
+    return lo, hi
+
+
+@numba.njit(cache=True)
+def _int_zeros(n):
+    """int64 zeros (a loop: ``np.zeros`` is one more numpy overload to compile)."""
+    out = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        out[i] = 0
+    return out
+
+
+@numba.njit(cache=True)
+def _gather3(x, y, z, order):
+    """``x[order], y[order], z[order]`` by a loop (fancy indexing is slow to compile)."""
+    n = order.shape[0]
+    gx = np.empty(n)
+    gy = np.empty(n)
+    gz = np.empty(n)
+    for t in range(n):
+        gx[t] = x[order[t]]
+        gy[t] = y[order[t]]
+        gz[t] = z[order[t]]
+    return gx, gy, gz
+
+
+_RADIX_BITS = 15  # two passes over the 30-bit Morton codes
+
+
+@numba.njit(cache=True)
 def _morton_order(x, y, z):
-    """Point order along a 3D Morton (Z-order) curve, 10 bits per axis (equal codes by index)."""
+    """Point order along a 3D Morton (Z-order) curve, 10 bits per axis (equal codes by index).
+
+    A stable two-pass radix sort of the codes (ties stay in index order), which numba compiles
+    much faster than its general sort.
+    """
     n = x.shape[0]
-    lo0 = x.min()
-    lo1 = y.min()
-    lo2 = z.min()
-    ext = max(x.max() - lo0, y.max() - lo1, z.max() - lo2)
+    lo0, hi0 = _min_max(x, 0, n)
+    lo1, hi1 = _min_max(y, 0, n)
+    lo2, hi2 = _min_max(z, 0, n)
+    ext = max(hi0 - lo0, hi1 - lo1, hi2 - lo2)
     scale = 1023.0 / ext if ext > 0 else 0.0
-    keys = np.empty(n, dtype=np.int64)
+    codes = np.empty(n, dtype=np.int64)
     for i in range(n):
         q0 = min(int((x[i] - lo0) * scale), 1023)
         q1 = min(int((y[i] - lo1) * scale), 1023)
         q2 = min(int((z[i] - lo2) * scale), 1023)
-        code = _spread3(q0) | (_spread3(q1) << 1) | (_spread3(q2) << 2)
-        keys[i] = code * n + i  # unique keys: a plain sort, ties broken by index
-    keys.sort()
+        codes[i] = _spread3(q0) | (_spread3(q1) << 1) | (_spread3(q2) << 2)
+    order = np.empty(n, dtype=np.int64)
     for i in range(n):
-        keys[i] = keys[i] % n
-    return keys
+        order[i] = i
+    spare = np.empty(n, dtype=np.int64)
+    buckets = 1 << _RADIX_BITS
+    count = np.empty(buckets + 1, dtype=np.int64)
+    for shift in range(0, 2 * _RADIX_BITS, _RADIX_BITS):
+        for d in range(buckets + 1):
+            count[d] = 0
+        for i in range(n):
+            count[((codes[i] >> shift) & (buckets - 1)) + 1] += 1
+        for d in range(buckets):
+            count[d + 1] += count[d]
+        for t in range(n):  # in the current order: stable
+            i = order[t]
+            d = (codes[i] >> shift) & (buckets - 1)
+            spare[count[d]] = i
+            count[d] += 1
+        order, spare = spare, order
+    return order
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _box_gap2(box, i, cx, cy, cz):
     """Squared distance from (cx, cy, cz) to the axis-aligned box ``box[i] = [x0, x1, y0, y1, z0, z1]``."""
     gx = max(box[i, 0] - cx, 0.0, cx - box[i, 1])
@@ -94,36 +156,60 @@ def fps_frame(xyz, num_samples, out):
     order = _morton_order(x0, y0, z0)
     nleaf = (n + _LEAF - 1) // _LEAF
     for leaf in range(nleaf):
-        # a leaf's points in ascending index order: the first maximum met is the lowest index
-        order[leaf * _LEAF:min(n, (leaf + 1) * _LEAF)].sort()
-    px = x0[order]
-    py = y0[order]
-    pz = z0[order]
-    dist = np.full(n, np.inf)
+        # a leaf's points in ascending index order (insertion sort of at most _LEAF): the first
+        # maximum met is the lowest index
+        a = leaf * _LEAF
+        e = min(n, a + _LEAF)
+        for t in range(a + 1, e):
+            v = order[t]
+            u = t
+            while u > a and order[u - 1] > v:
+                order[u] = order[u - 1]
+                u -= 1
+            order[u] = v
+    px = np.empty(n)
+    py = np.empty(n)
+    pz = np.empty(n)
+    dist = np.empty(n)
+    for t in range(n):
+        px[t] = x0[order[t]]
+        py[t] = y0[order[t]]
+        pz[t] = z0[order[t]]
+        dist[t] = np.inf
     ngroup = (nleaf + _GROUP - 1) // _GROUP
     box = np.empty((nleaf, 6))
-    leaf_max = np.full(nleaf, np.inf)
+    leaf_max = np.empty(nleaf)
     leaf_arg = np.empty(nleaf, dtype=np.int64)  # original index of the leaf's best point
     gbox = np.empty((ngroup, 6))
-    group_max = np.full(ngroup, np.inf)
+    group_max = np.empty(ngroup)
     group_arg = np.empty(ngroup, dtype=np.int64)
     for leaf in range(nleaf):
         a = leaf * _LEAF
         e = min(n, a + _LEAF)
-        box[leaf, 0] = px[a:e].min()
-        box[leaf, 1] = px[a:e].max()
-        box[leaf, 2] = py[a:e].min()
-        box[leaf, 3] = py[a:e].max()
-        box[leaf, 4] = pz[a:e].min()
-        box[leaf, 5] = pz[a:e].max()
-        leaf_arg[leaf] = order[a:e].min()
+        box[leaf, 0], box[leaf, 1] = _min_max(px, a, e)
+        box[leaf, 2], box[leaf, 3] = _min_max(py, a, e)
+        box[leaf, 4], box[leaf, 5] = _min_max(pz, a, e)
+        leaf_arg[leaf] = order[a]  # the leaf is sorted: its first index is its lowest
+        leaf_max[leaf] = np.inf
     for g in range(ngroup):
         a = g * _GROUP
         e = min(nleaf, a + _GROUP)
         for c in range(0, 6, 2):
-            gbox[g, c] = box[a:e, c].min()
-            gbox[g, c + 1] = box[a:e, c + 1].max()
-        group_arg[g] = leaf_arg[a:e].min()
+            lo = box[a, c]
+            hi = box[a, c + 1]
+            for leaf in range(a + 1, e):
+                if box[leaf, c] < lo:
+                    lo = box[leaf, c]
+                if box[leaf, c + 1] > hi:
+                    hi = box[leaf, c + 1]
+            gbox[g, c] = lo
+            gbox[g, c + 1] = hi
+        arg = leaf_arg[a]
+        for leaf in range(a + 1, e):
+            if leaf_arg[leaf] < arg:
+                arg = leaf_arg[leaf]
+        group_arg[g] = arg
+        group_max[g] = np.inf
     pick = 0
     for step in range(num_samples):
         out[step] = pick
@@ -198,12 +284,12 @@ def _grid_shape(x, y, z, radius):
     point.
     """
     n = x.shape[0]
-    x0 = x.min()
-    y0 = y.min()
-    z0 = z.min()
-    wx = x.max() - x0
-    wy = y.max() - y0
-    wz = z.max() - z0
+    x0, x1 = _min_max(x, 0, n)
+    y0, y1 = _min_max(y, 0, n)
+    z0, z1 = _min_max(z, 0, n)
+    wx = x1 - x0
+    wy = y1 - y0
+    wz = z1 - z0
     cell = radius * (1.0 + 1e-6)
     cap = _CELL_CAP * n + 64
     while True:
@@ -223,7 +309,7 @@ def _build_grid(x, y, z, radius):
     x0, y0, z0, cell, nx, ny, nz = _grid_shape(x, y, z, radius)
     inv = 1.0 / cell
     cell_of = np.empty(n, dtype=np.int64)
-    start = np.zeros(nx * ny * nz + 1, dtype=np.int64)
+    start = _int_zeros(nx * ny * nz + 1)
     for i in range(n):
         ix = min(int((x[i] - x0) * inv), nx - 1)
         iy = min(int((y[i] - y0) * inv), ny - 1)
@@ -231,15 +317,17 @@ def _build_grid(x, y, z, radius):
         c = (ix * ny + iy) * nz + iz
         cell_of[i] = c
         start[c + 1] += 1
+    fill = np.empty(nx * ny * nz, dtype=np.int64)
     for c in range(nx * ny * nz):
         start[c + 1] += start[c]
-    fill = start[:-1].copy()
+        fill[c] = start[c]
     members = np.empty(n, dtype=np.int64)
     for i in range(n):  # ascending i: every cell's list is sorted
         c = cell_of[i]
         members[fill[c]] = i
         fill[c] += 1
-    return x0, y0, z0, inv, nx, ny, nz, start, members, x[members], y[members], z[members]
+    sx, sy, sz = _gather3(x, y, z, members)
+    return x0, y0, z0, inv, nx, ny, nz, start, members, sx, sy, sz
 
 
 @numba.njit(cache=True)
@@ -330,7 +418,7 @@ def _ball_centres(x, y, z, x0, y0, z0, inv, nx, ny, nz, start, members, sx, sy, 
 
 
 @numba.njit(cache=True)
-def _ball_frame(xyz_b, cb, radius, k, idx_b, count_b):
+def ball_frame(xyz_b, cb, radius, k, idx_b, count_b):
     """One whole frame on the calling thread."""
     n = xyz_b.shape[0]
     if n == 0:
@@ -347,7 +435,7 @@ def _ball_frame(xyz_b, cb, radius, k, idx_b, count_b):
 def ball_query_frames(xyz, centers, radius, k, idx, count):
     """Like ``ball_query``, with the frames in parallel (many small frames, e.g. one per ROI)."""
     for b in numba.prange(xyz.shape[0]):
-        _ball_frame(xyz[b], centers[b], radius, k, idx[b], count[b])
+        ball_frame(xyz[b], centers[b], radius, k, idx[b], count[b])
 
 
 @numba.njit(cache=True, parallel=True)
@@ -370,6 +458,19 @@ def ball_query(xyz, centers, radius, k, idx, count):
             _ball_centres(x, y, z, x0, y0, z0, inv, nx, ny, nz, start, members, sx, sy, sz,
                           centers[b], blk * _BQ_BLOCK, min(s, (blk + 1) * _BQ_BLOCK), radius * radius, k,
                           max(n // 8, 4 * k), idx[b], count[b])
+
+
+# Small calls run serial kernels on the calling thread: waking the thread pool costs more than the
+# work, and a serial kernel compiles several times faster than a parallel one, so a small first
+# call never pays for a parallel compile. With one numba thread nothing runs parallel. Serial ball
+# query and three-NN loop over the frames in Python, so only up to SERIAL_FRAMES frames.
+SERIAL_QUERIES = 2048  # ball-query centres or three-NN unknown points, over the whole batch
+SERIAL_ELEMENTS = 1 << 18  # output elements of grouping and interpolation
+SERIAL_FRAMES = 64
+
+
+def serial(work: int, limit: int, frames: int = 1) -> bool:
+    return frames <= SERIAL_FRAMES and (work <= limit or numba.get_num_threads() == 1)
 
 
 def by_frames(frames: int, queries: int, block: int) -> bool:
@@ -412,6 +513,21 @@ def group_points(features, idx, out):
                 o[i, j] = f[ib[i, j]]
 
 
+@numba.njit(cache=True)
+def group_points_serial(features, idx, out):
+    """Same result as ``group_points`` on the calling thread, for small calls."""
+    nb, nc = features.shape[0], features.shape[1]
+    s, k = idx.shape[1], idx.shape[2]
+    for b in range(nb):
+        ib = idx[b]
+        for c in range(nc):
+            f = features[b, c]
+            o = out[b, c]
+            for i in range(s):
+                for j in range(k):
+                    o[i, j] = f[ib[i, j]]
+
+
 @numba.njit(cache=True, parallel=True)
 def group_points_grad(grad, idx, out):
     """Backward of ``group_points``: out (B, C, N) = scatter-add of grad (B, C, S, K) at idx.
@@ -440,10 +556,10 @@ def _column_grid(kx, ky, kz):
     LiDAR points spread in x, y far more than in z, so columns (all z) are the natural cells.
     """
     m = kx.shape[0]
-    x0 = kx.min()
-    y0 = ky.min()
-    wx = kx.max() - x0
-    wy = ky.max() - y0
+    x0, x1 = _min_max(kx, 0, m)
+    y0, y1 = _min_max(ky, 0, m)
+    wx = x1 - x0
+    wy = y1 - y0
     cells = max(m / 2.0, 1.0)
     h = max(np.sqrt(wx * wy / cells), max(wx, wy) / cells)
     if not h > 0.0:
@@ -452,24 +568,26 @@ def _column_grid(kx, ky, kz):
     nx = int(wx * inv) + 1
     ny = int(wy * inv) + 1
     col = np.empty(m, dtype=np.int64)
-    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    start = _int_zeros(nx * ny + 1)
     for j in range(m):
         c = min(int((kx[j] - x0) * inv), nx - 1) * ny + min(int((ky[j] - y0) * inv), ny - 1)
         col[j] = c
         start[c + 1] += 1
+    fill = np.empty(nx * ny, dtype=np.int64)
     for c in range(nx * ny):
         start[c + 1] += start[c]
-    fill = start[:-1].copy()
+        fill[c] = start[c]
     members = np.empty(m, dtype=np.int64)
     for j in range(m):
         members[fill[col[j]]] = j
         fill[col[j]] += 1
     # slack for the rounding of the cell assignment against the cell borders used in the bounds
     eps = 1e-6 * h + 1e-9 * (abs(x0) + abs(y0) + wx + wy)
-    return x0, y0, h, inv, nx, ny, start, members, kx[members], ky[members], kz[members], eps
+    sx, sy, sz = _gather3(kx, ky, kz, members)
+    return x0, y0, h, inv, nx, ny, start, members, sx, sy, sz, eps
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _scan_column(c, start, members, sx, sy, sz, ux, uy, uz, b0, b1, b2, i0, i1, i2):
     """Merge column ``c``'s points into the best three, ordered by (squared distance, index)."""
     for t in range(start[c], start[c + 1]):
@@ -554,7 +672,7 @@ _NN_BLOCK = 256  # unknown points per parallel task
 
 
 @numba.njit(cache=True)
-def _three_nn_frame(ub, kb, i0, i1, dist_b, idx_b):
+def three_nn_frame(ub, kb, i0, i1, dist_b, idx_b):
     kx, ky, kz = _soa(kb)
     x0, y0, h, inv, nx, ny, start, members, sx, sy, sz, eps = _column_grid(kx, ky, kz)
     for i in range(i0, i1):
@@ -566,7 +684,7 @@ def _three_nn_frame(ub, kb, i0, i1, dist_b, idx_b):
 def three_nn_frames(unknown, known, dist, idx):
     """Like ``three_nn``, with the frames in parallel."""
     for b in numba.prange(unknown.shape[0]):
-        _three_nn_frame(unknown[b], known[b], 0, unknown.shape[1], dist[b], idx[b])
+        three_nn_frame(unknown[b], known[b], 0, unknown.shape[1], dist[b], idx[b])
 
 
 @numba.njit(cache=True, parallel=True)
@@ -606,6 +724,21 @@ def three_interpolate(features, idx, weight, out):
         wb = weight[b]
         for i in range(blk * _ROW_BLOCK, min(n, (blk + 1) * _ROW_BLOCK)):
             o[i] = wb[i, 0] * f[ib[i, 0]] + wb[i, 1] * f[ib[i, 1]] + wb[i, 2] * f[ib[i, 2]]
+
+
+@numba.njit(cache=True)
+def three_interpolate_serial(features, idx, weight, out):
+    """Same result as ``three_interpolate`` on the calling thread, for small calls."""
+    nb, nc = features.shape[0], features.shape[1]
+    n = idx.shape[1]
+    for b in range(nb):
+        ib = idx[b]
+        wb = weight[b]
+        for c in range(nc):
+            f = features[b, c]
+            o = out[b, c]
+            for i in range(n):
+                o[i] = wb[i, 0] * f[ib[i, 0]] + wb[i, 1] * f[ib[i, 1]] + wb[i, 2] * f[ib[i, 2]]
 
 
 @numba.njit(cache=True, parallel=True)

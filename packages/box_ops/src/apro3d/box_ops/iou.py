@@ -29,8 +29,17 @@ from ._arrays import (
     is_torch,
 )
 
-# Below this many pairs the serial kernel wins: waking the thread pool costs more than the work.
+# Below this many pairs (aligned: boxes) the serial kernel wins: waking the thread pool costs more
+# than the work. Serial kernels also compile several times faster than the parallel ones, so a
+# small first call never pays for a parallel compile; with one numba thread nothing runs parallel.
 _SERIAL_PAIRS = 40_000
+_SERIAL_ALIGNED = 4096
+
+
+def _serial(work: int, limit: int) -> bool:
+    import numba
+
+    return work <= limit or numba.get_num_threads() == 1
 
 
 def _cpu_view(x: Any, dtype: np.dtype) -> np.ndarray:
@@ -85,7 +94,7 @@ def _pairwise(a: Any, b: Any, use_z: bool) -> Any:
     from . import _iou_cpu
 
     out = np.zeros((n, m), dtype=dtype)
-    kernel = _iou_cpu.iou_matrix_serial if n * m <= _SERIAL_PAIRS else _iou_cpu.iou_matrix
+    kernel = _iou_cpu.iou_matrix_serial if _serial(n * m, _SERIAL_PAIRS) else _iou_cpu.iou_matrix
     kernel(_cpu_view(a, dtype), _cpu_view(b, dtype), out, use_z)
     return _wrap(out, a)
 
@@ -109,7 +118,8 @@ def _aligned(a: Any, b: Any, use_z: bool) -> Any:
     # float64 in and out whatever the dtype: one compiled signature, and the cast of an (N,)
     # result is free.
     out = np.zeros((n,), dtype=np.float64)
-    _iou_cpu.iou_aligned(_cpu_view(a, np.float64), _cpu_view(b, np.float64), out, use_z)
+    kernel = _iou_cpu.iou_aligned_serial if _serial(n, _SERIAL_ALIGNED) else _iou_cpu.iou_aligned
+    kernel(_cpu_view(a, np.float64), _cpu_view(b, np.float64), out, use_z)
     return _wrap(out.astype(dtype, copy=False), a)
 
 
@@ -179,5 +189,9 @@ def iou_2d(a: Any, b: Any) -> Any:
     # One compiled signature (float64); image-box matrices are small, so the final cast is cheap.
     out = np.zeros((n, m), dtype=np.float64)
     if n and m:
-        _iou_cpu.iou_2d_matrix(_cpu_view(a, np.float64), _cpu_view(b, np.float64), out)
+        a_np, b_np = _cpu_view(a, np.float64), _cpu_view(b, np.float64)
+        if _serial(n * m, _SERIAL_PAIRS):
+            _iou_cpu.iou_2d_rows(a_np, b_np, out, 0, n)
+        else:
+            _iou_cpu.iou_2d_matrix(a_np, b_np, out)
     return _wrap(out.astype(dtype, copy=False), a)

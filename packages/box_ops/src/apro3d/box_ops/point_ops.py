@@ -148,10 +148,11 @@ def farthest_point_sample(xyz: Any, num_samples: int) -> Any:
         from . import _point_ops_cpu
 
         coords = _coords(xyz, "xyz")
-        if b == 1:
+        if b == 1 or _point_ops_cpu.serial(b, 1, b):
             # one frame is one sequential greedy loop: no parallel region (whose idle threads
-            # would only spin)
-            _point_ops_cpu.fps_frame(coords[0], s, out[0])
+            # would only spin, and whose compile would make the first call slow)
+            for frame in range(b):
+                _point_ops_cpu.fps_frame(coords[frame], s, out[frame])
         else:
             _point_ops_cpu.fps(coords, s, out)
     return _torch_out(out) if is_torch(xyz) else out
@@ -197,9 +198,14 @@ def ball_query(xyz: Any, centers: Any, radius: float, num_samples: int) -> tuple
     if b and s:
         from . import _point_ops_cpu
 
-        kernel = (_point_ops_cpu.ball_query_frames if _point_ops_cpu.by_frames(b, s, _point_ops_cpu._BQ_BLOCK)
-                  else _point_ops_cpu.ball_query)
-        kernel(_coords(xyz, "xyz"), _coords(centers, "centers"), r, k, idx, count)
+        xyz_np, centers_np = _coords(xyz, "xyz"), _coords(centers, "centers")
+        if _point_ops_cpu.serial(b * s, _point_ops_cpu.SERIAL_QUERIES, b):
+            for frame in range(b):
+                _point_ops_cpu.ball_frame(xyz_np[frame], centers_np[frame], r, k, idx[frame], count[frame])
+        else:
+            kernel = (_point_ops_cpu.ball_query_frames if _point_ops_cpu.by_frames(b, s, _point_ops_cpu._BQ_BLOCK)
+                      else _point_ops_cpu.ball_query)
+            kernel(xyz_np, centers_np, r, k, idx, count)
     if is_torch(xyz):
         return _torch_out(idx), _torch_out(count)
     return idx, count
@@ -223,7 +229,9 @@ def _group_forward(features: Any, idx: Any) -> Any:
     if out.size:
         from . import _point_ops_cpu
 
-        _point_ops_cpu.group_points(_np(features), _np(idx, np.int64), out)
+        kernel = (_point_ops_cpu.group_points_serial if _point_ops_cpu.serial(out.size, _point_ops_cpu.SERIAL_ELEMENTS)
+                  else _point_ops_cpu.group_points)
+        kernel(_np(features), _np(idx, np.int64), out)
     return _torch_out(out) if is_torch(features) else out
 
 
@@ -354,9 +362,14 @@ def three_nn(unknown: Any, known: Any) -> tuple[Any, Any]:
     if b and n:
         from . import _point_ops_cpu
 
-        kernel = (_point_ops_cpu.three_nn_frames if _point_ops_cpu.by_frames(b, n, _point_ops_cpu._NN_BLOCK)
-                  else _point_ops_cpu.three_nn)
-        kernel(_coords(unknown, "unknown"), _coords(known, "known"), dist, idx)
+        unknown_np, known_np = _coords(unknown, "unknown"), _coords(known, "known")
+        if _point_ops_cpu.serial(b * n, _point_ops_cpu.SERIAL_QUERIES, b):
+            for frame in range(b):
+                _point_ops_cpu.three_nn_frame(unknown_np[frame], known_np[frame], 0, n, dist[frame], idx[frame])
+        else:
+            kernel = (_point_ops_cpu.three_nn_frames if _point_ops_cpu.by_frames(b, n, _point_ops_cpu._NN_BLOCK)
+                      else _point_ops_cpu.three_nn)
+            kernel(unknown_np, known_np, dist, idx)
     dist = dist.astype(common_float_dtype(unknown), copy=False)
     if is_torch(unknown):
         return _torch_out(dist), _torch_out(idx)
@@ -378,7 +391,10 @@ def _interp_forward(features: Any, idx: Any, weight: Any) -> Any:
     if out.size:
         from . import _point_ops_cpu
 
-        _point_ops_cpu.three_interpolate(f, _np(idx, np.int64), _np(weight), out)
+        kernel = (_point_ops_cpu.three_interpolate_serial
+                  if _point_ops_cpu.serial(out.size, _point_ops_cpu.SERIAL_ELEMENTS)
+                  else _point_ops_cpu.three_interpolate)
+        kernel(f, _np(idx, np.int64), _np(weight), out)
     return _torch_out(out) if is_torch(features) else out
 
 
