@@ -178,8 +178,16 @@ def box_params(boxes):
 
 
 @njit(cache=True)
-def pair_inter_bev(pa, i, pb, j, px, py):
-    """Exact BEV intersection area of box i of params ``pa`` and box j of params ``pb``."""
+def pair_iou(pa, i, pb, j, use_z, px, py):
+    """IoU of box i of params ``pa`` and box j of params ``pb``: BEV, or 3D when ``use_z``."""
+    area_a = 4.0 * pa[i, 2] * pa[i, 3]
+    area_b = 4.0 * pb[j, 2] * pb[j, 3]
+    hz = 0.0
+    if use_z:
+        hz = min(pa[i, 7], pb[j, 7]) - max(pa[i, 6], pb[j, 6])
+        if hz <= 0.0:
+            return 0.0
+    # exact BEV intersection, with B expressed in A's frame
     ca = pa[i, 4]
     sa = pa[i, 5]
     cb = pb[j, 4]
@@ -190,23 +198,13 @@ def pair_inter_bev(pa, i, pb, j, px, py):
     ty = ca * dy - sa * dx
     c = cb * ca + sb * sa
     s = sb * ca - cb * sa
-    return rect_inter_area(tx, ty, c, s, pa[i, 2], pa[i, 3], pb[j, 2], pb[j, 3], px, py)
-
-
-@njit(cache=True)
-def pair_iou(pa, i, pb, j, use_z, px, py):
-    area_a = 4.0 * pa[i, 2] * pa[i, 3]
-    area_b = 4.0 * pb[j, 2] * pb[j, 3]
+    inter = rect_inter_area(tx, ty, c, s, pa[i, 2], pa[i, 3], pb[j, 2], pb[j, 3], px, py)
     if use_z:
-        hz = min(pa[i, 7], pb[j, 7]) - max(pa[i, 6], pb[j, 6])
-        if hz <= 0.0:
-            return 0.0
-        inter = pair_inter_bev(pa, i, pb, j, px, py) * hz
+        inter = inter * hz
         va = area_a * (pa[i, 7] - pa[i, 6])
         vb = area_b * (pb[j, 7] - pb[j, 6])
         union = va + vb - inter
     else:
-        inter = pair_inter_bev(pa, i, pb, j, px, py)
         union = area_a + area_b - inter
     if inter <= 0.0:
         return 0.0
