@@ -31,7 +31,8 @@ from ._arrays import (
 
 # Below this many pairs (aligned: boxes) the serial kernel wins: waking the thread pool costs more
 # than the work. Serial kernels also compile several times faster than the parallel ones, so a
-# small first call never pays for a parallel compile; with one numba thread nothing runs parallel.
+# small first call never pays for a parallel compile. With one numba thread the aligned and
+# image-box IoU (whose serial kernels are the same loops) never run parallel.
 _SERIAL_PAIRS = 40_000
 _SERIAL_ALIGNED = 4096
 
@@ -94,7 +95,8 @@ def _pairwise(a: Any, b: Any, use_z: bool) -> Any:
     from . import _iou_cpu
 
     out = np.zeros((n, m), dtype=dtype)
-    kernel = _iou_cpu.iou_matrix_serial if _serial(n * m, _SERIAL_PAIRS) else _iou_cpu.iou_matrix
+    # by size only: the parallel kernel also prunes pairs by a sweep, which pays on one thread too
+    kernel = _iou_cpu.iou_matrix_serial if n * m <= _SERIAL_PAIRS else _iou_cpu.iou_matrix
     kernel(_cpu_view(a, dtype), _cpu_view(b, dtype), out, use_z)
     return _wrap(out, a)
 
