@@ -62,7 +62,7 @@ CALLS = {
     "rotate_points_z": "f(points3[None], np.float32([0.3]))",
     "points_to_box_frame": "f(points3[:64], boxes[:64])",
     "limit_period": "f(boxes[:, 6])",
-    "enlarge": "f(boxes, [0.2, 0.2, 0.2])",
+    "enlarge": "f(boxes, np.float32([0.2, 0.2, 0.2]))",
     "camera_to_lidar": "f(boxes_cam, calib)",
     "lidar_to_camera": "f(boxes, calib)",
     "lidar_points_to_rect": "f(points3, calib)",
