@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from apro3d.box_ops import _iou_cpu, _point_ops_cpu, points
+from apro3d.box_ops import _iou_cpu, _point_ops_cpu
 
 
 def _boxes(rng, n):
@@ -46,26 +46,6 @@ def test_iou_2d_parallel_equals_serial():
     _iou_cpu.iou_2d_rows(a, b, ser, 0, 300)
     assert (ser > 0).sum() > 300
     np.testing.assert_array_equal(par, ser)
-
-
-def test_points_in_boxes_parallel_equals_serial():
-    rng = np.random.default_rng(2)
-    boxes = _boxes(rng, 40)
-    params = points._box_params_numpy(boxes, np.zeros(3))
-    n = 3 * points._BLOCK + 17  # several parallel tasks, the last one partial
-    pts = np.stack([rng.uniform(0, 40, n), rng.uniform(-20, 20, n), rng.uniform(-3, 1, n)], 1).astype(np.float32)
-    grid = points._build_grid(params)
-    first_par = np.empty(n, np.int64)
-    first_ser = np.empty(n, np.int64)
-    points._first_box_cpu(pts, params, *grid, first_par)
-    points._first_box_range(pts, params, *grid, first_ser, 0, n)
-    assert (first_ser >= 0).sum() > 50
-    np.testing.assert_array_equal(first_par, first_ser)
-    mask_par = np.empty((n, 40), np.bool_)
-    mask_ser = np.empty((n, 40), np.bool_)
-    points._mask_cpu(pts, params, *grid, mask_par)
-    points._mask_range(pts, params, *grid, mask_ser, 0, n)
-    np.testing.assert_array_equal(mask_par, mask_ser)
 
 
 def _frames(rng, b, n):

@@ -11,11 +11,11 @@ corners against A's four sides (Sutherland-Hodgman) and takes the shoelace area.
 A's centre keeps the coordinates at the size of the boxes, so 1 cm boxes 70 m from the origin keep
 their digits.
 
-Importing this module compiles nothing; kernels compile on first call (cached on disk). The helpers
-are plain ``njit`` functions called by the kernels (LLVM inlines them when it optimises the
-kernel), not ``inline="always"``: numba's own inlining copies and re-types a helper's IR at every
-call site, which made the first compile of ``iou_bev`` several times slower. Small calls run
-the serial kernels, whose compile is much cheaper than that of the ``parallel=True`` ones.
+Importing this module compiles nothing; kernels compile on first call (cached on disk). numba's
+``inline="always"`` copies and re-types a helper's IR at every call site: the clipping is inlined
+once, into ``pair_iou`` (kept inlined, as plain calls measured slower), and no helper calls it
+twice. Small calls run the serial kernels, whose compile is much cheaper than that of the
+``parallel=True`` ones.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ _REL_SLACK = 1e-12
 _ABS_SLACK = 1e-12
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def rect_inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py):
     """Area of A ∩ B for A = [-ahx, ahx] x [-ahy, ahy] and B centred at (tx, ty) in A's frame,
     turned by the angle with cosine ``c`` and sine ``s`` relative to A, half sizes (bhx, bhy).
@@ -127,7 +127,7 @@ def rect_inter_area(tx, ty, c, s, ahx, ahy, bhx, bhy, px, py):
     return inter
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def rect_inter_upper_bound(tx, ty, c, s, ahx, ahy, bhx, bhy):
     """Cheap upper bound of the intersection area: A ∩ (B's bounding box in A's frame)."""
     ac = abs(c)
@@ -177,7 +177,7 @@ def box_params(boxes):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pair_iou(pa, i, pb, j, use_z, px, py):
     """IoU of box i of params ``pa`` and box j of params ``pb``: BEV, or 3D when ``use_z``."""
     area_a = 4.0 * pa[i, 2] * pa[i, 3]

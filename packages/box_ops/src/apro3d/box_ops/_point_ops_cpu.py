@@ -33,7 +33,7 @@ _LEAF = 32  # points per leaf of the FPS index
 _GROUP = 16  # leaves per group
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _spread3(v):
     """The 10 low bits of v spaced three apart (bit k -> bit 3k)."""
     v &= 0x3FF
@@ -128,7 +128,7 @@ def _morton_order(x, y, z):
     return order
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _box_gap2(box, i, cx, cy, cz):
     """Squared distance from (cx, cy, cz) to the axis-aligned box ``box[i] = [x0, x1, y0, y1, z0, z1]``."""
     gx = max(box[i, 0] - cx, 0.0, cx - box[i, 1])
@@ -587,7 +587,7 @@ def _column_grid(kx, ky, kz):
     return x0, y0, h, inv, nx, ny, start, members, sx, sy, sz, eps
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _scan_column(c, start, members, sx, sy, sz, ux, uy, uz, b0, b1, b2, i0, i1, i2):
     """Merge column ``c``'s points into the best three, ordered by (squared distance, index)."""
     for t in range(start[c], start[c + 1]):

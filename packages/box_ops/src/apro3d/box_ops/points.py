@@ -7,11 +7,10 @@ is added to the *size*, so each face moves out by ``extra / 2``).
 
 Where it runs:
 
-- numpy arrays and CPU tensors: numba ``njit(cache=True)`` kernels, a serial one for fewer than
-  ``_PARALLEL_FROM`` points (or one numba thread) and a ``parallel=True`` one over blocks of points
-  otherwise (compiled only when first needed). The boxes' axis-aligned BEV bounds are binned into a
-  uniform grid (a CSR list of box ids per cell, ids ascending), so each point is tested exactly only
-  against the few boxes whose bounds share its cell; points in empty cells cost one lookup.
+- numpy arrays and CPU tensors: a numba ``njit(parallel=True, cache=True)`` kernel. The boxes'
+  axis-aligned BEV bounds are binned into a uniform grid (a CSR list of box ids per cell, ids
+  ascending), so each point is tested exactly only against the few boxes whose bounds share its
+  cell; points in empty cells cost one lookup.
 - CUDA tensors: ``numba.cuda`` kernels (``_points_cuda``: one thread per point testing every box
   for the index, one thread per point-box pair for the mask), reading the tensors zero-copy and
   launched on torch's current stream. ``numba.cuda`` is imported on first use only.
@@ -86,7 +85,7 @@ def _box_params_torch(boxes: Any, extra: np.ndarray) -> Any:
 # CPU kernels
 # ------------------------------------------------------------------------------------------------
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _inside(px, py, pz, params, j):
     dz = pz - params[j, _CZ]
     if abs(dz) > params[j, _HZ]:
@@ -102,34 +101,34 @@ def _inside(px, py, pz, params, j):
     return abs(ly) <= params[j, _HY]
 
 
-def _build_grid(params: np.ndarray) -> tuple:
+@numba.njit(cache=True)
+def _build_grid(params):
     """Bin the boxes' BEV bounds into a uniform grid.
 
     Returns (grid_lo (2,), grid_hi (2,), inv_cell, nx, ny, cell_start (nx*ny+1,), cell_boxes):
     the boxes whose bounds touch cell ``c`` are ``cell_boxes[cell_start[c]:cell_start[c + 1]]``,
     in ascending order.
-
-    The per-box bounds, the median and the cell size are elementwise float64 numpy (the same
-    operations in the same order as a scalar loop, so the same bits); only the CSR fill is a numba
-    kernel, of plain loops: numba's own median, min and max would each add seconds to the first
-    compile.
     """
     m = params.shape[0]
-    c = np.abs(params[:, _COS])
-    s = np.abs(params[:, _SIN])
-    ex = c * params[:, _HX] + s * params[:, _HY]
-    ey = s * params[:, _HX] + c * params[:, _HY]
-    # pad so that rounding in the bounds can never prune a point the exact test accepts
-    pad = 1e-7 * (np.abs(params[:, _CX]) + np.abs(params[:, _CY]) + ex + ey) + 1e-9
-    ex += pad
-    ey += pad
-    lo_x = params[:, _CX] - ex
-    lo_y = params[:, _CY] - ey
-    hi_x = params[:, _CX] + ex
-    hi_y = params[:, _CY] + ey
-    sides = np.maximum(2.0 * ex, 2.0 * ey)
-    grid_lo = np.array([lo_x.min(), lo_y.min()])
-    grid_hi = np.array([hi_x.max(), hi_y.max()])
+    lo = np.empty((m, 2))
+    hi = np.empty((m, 2))
+    sides = np.empty(m)
+    for j in range(m):
+        c = abs(params[j, _COS])
+        s = abs(params[j, _SIN])
+        ex = c * params[j, _HX] + s * params[j, _HY]
+        ey = s * params[j, _HX] + c * params[j, _HY]
+        # pad so that rounding in the bounds can never prune a point the exact test accepts
+        pad = 1e-7 * (abs(params[j, _CX]) + abs(params[j, _CY]) + ex + ey) + 1e-9
+        ex += pad
+        ey += pad
+        lo[j, 0] = params[j, _CX] - ex
+        lo[j, 1] = params[j, _CY] - ey
+        hi[j, 0] = params[j, _CX] + ex
+        hi[j, 1] = params[j, _CY] + ey
+        sides[j] = max(2.0 * ex, 2.0 * ey)
+    grid_lo = np.array([lo[:, 0].min(), lo[:, 1].min()])
+    grid_hi = np.array([hi[:, 0].max(), hi[:, 1].max()])
     x0 = grid_lo[0]
     y0 = grid_lo[1]
     width = grid_hi[0] - x0
@@ -139,53 +138,45 @@ def _build_grid(params: np.ndarray) -> tuple:
     # doubles while the box-cell entries would exceed a budget (a few huge boxes among many
     # small ones would otherwise cover millions of small cells each)
     cell = 0.5 * np.median(sides)
-    cell = float(max(cell, width / 1024.0, height / 1024.0, 1e-6))
+    cell = max(cell, width / 1024.0, height / 1024.0, 1e-6)
     budget = 64 * m + (1 << 20)
     while True:
         inv_cell = 1.0 / cell
-        # integer-valued terms far below 2**53: the sum is exact in any order
-        entries = ((np.floor((hi_x - x0) * inv_cell) - np.floor((lo_x - x0) * inv_cell) + 1.0)
-                   * (np.floor((hi_y - y0) * inv_cell) - np.floor((lo_y - y0) * inv_cell) + 1.0)).sum()
+        entries = 0.0
+        for j in range(m):
+            entries += (np.floor((hi[j, 0] - x0) * inv_cell) - np.floor((lo[j, 0] - x0) * inv_cell) + 1.0) \
+                * (np.floor((hi[j, 1] - y0) * inv_cell) - np.floor((lo[j, 1] - y0) * inv_cell) + 1.0)
         if entries <= budget:
             break
         cell *= 2.0
     nx = min(int(width * inv_cell) + 1, 1025)
     ny = min(int(height * inv_cell) + 1, 1025)
-    # bounds are >= the grid origin, so truncation is the floor, as ``int`` in the cell lookup
-    ix0 = np.minimum(((lo_x - x0) * inv_cell).astype(np.int64), nx - 1)
-    ix1 = np.minimum(((hi_x - x0) * inv_cell).astype(np.int64), nx - 1)
-    iy0 = np.minimum(((lo_y - y0) * inv_cell).astype(np.int64), ny - 1)
-    iy1 = np.minimum(((hi_y - y0) * inv_cell).astype(np.int64), ny - 1)
-    cell_start = np.zeros(nx * ny + 1, dtype=np.int64)
-    cell_boxes = np.empty(int(((ix1 - ix0 + 1) * (iy1 - iy0 + 1)).sum()), dtype=np.int64)
-    _fill_grid(ix0, ix1, iy0, iy1, ny, cell_start, np.empty(nx * ny, dtype=np.int64), cell_boxes)
-    return grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes
-
-
-@numba.njit(cache=True)
-def _fill_grid(ix0, ix1, iy0, iy1, ny, cell_start, fill, cell_boxes):
-    """CSR of the box ids per cell, box ``j`` covering cells ``[ix0[j], ix1[j]] x [iy0[j], iy1[j]]``.
-
-    ``cell_start`` (cells + 1,) zeros on entry; ``fill`` (cells,) scratch; ``cell_boxes`` sized to the
-    number of (box, cell) pairs.
-    """
-    m = ix0.shape[0]
+    counts = np.zeros(nx * ny + 1, dtype=np.int64)
     for j in range(m):
-        for ix in range(ix0[j], ix1[j] + 1):
-            for iy in range(iy0[j], iy1[j] + 1):
-                cell_start[ix * ny + iy + 1] += 1
-    for k in range(fill.shape[0]):
-        cell_start[k + 1] += cell_start[k]
-        fill[k] = cell_start[k]
+        ix0 = min(int((lo[j, 0] - x0) * inv_cell), nx - 1)
+        ix1 = min(int((hi[j, 0] - x0) * inv_cell), nx - 1)
+        iy0 = min(int((lo[j, 1] - y0) * inv_cell), ny - 1)
+        iy1 = min(int((hi[j, 1] - y0) * inv_cell), ny - 1)
+        for ix in range(ix0, ix1 + 1):
+            for iy in range(iy0, iy1 + 1):
+                counts[ix * ny + iy + 1] += 1
+    cell_start = np.cumsum(counts)
+    fill = cell_start[:-1].copy()
+    cell_boxes = np.empty(cell_start[-1], dtype=np.int64)
     for j in range(m):  # ascending j, so each cell's list is sorted
-        for ix in range(ix0[j], ix1[j] + 1):
-            for iy in range(iy0[j], iy1[j] + 1):
+        ix0 = min(int((lo[j, 0] - x0) * inv_cell), nx - 1)
+        ix1 = min(int((hi[j, 0] - x0) * inv_cell), nx - 1)
+        iy0 = min(int((lo[j, 1] - y0) * inv_cell), ny - 1)
+        iy1 = min(int((hi[j, 1] - y0) * inv_cell), ny - 1)
+        for ix in range(ix0, ix1 + 1):
+            for iy in range(iy0, iy1 + 1):
                 k = ix * ny + iy
                 cell_boxes[fill[k]] = j
                 fill[k] += 1
+    return grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _cell_of(px, py, grid_lo, grid_hi, inv_cell, nx, ny):
     """Grid cell of a point, or -1 when it lies outside every box's bounds."""
     if px < grid_lo[0] or py < grid_lo[1] or px > grid_hi[0] or py > grid_hi[1]:
@@ -198,44 +189,7 @@ def _cell_of(px, py, grid_lo, grid_hi, inv_cell, nx, ny):
 
 
 _BLOCK = 4096  # points per parallel task
-_PARALLEL_FROM = 4 * _BLOCK  # fewer points run serially, on the calling thread
-
-
-@numba.njit(cache=True)
-def _first_box_range(points, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes, out, i0, i1):
-    """``out[i]`` for the points ``i0 <= i < i1`` (the serial kernel, and one parallel task)."""
-    for i in range(i0, i1):
-        px = np.float64(points[i, 0])
-        py = np.float64(points[i, 1])
-        pz = np.float64(points[i, 2])
-        out[i] = -1
-        cell = _cell_of(px, py, grid_lo, grid_hi, inv_cell, nx, ny)
-        if cell < 0:
-            continue
-        for k in range(cell_start[cell], cell_start[cell + 1]):
-            j = cell_boxes[k]
-            if _inside(px, py, pz, params, j):
-                out[i] = j
-                break
-
-
-@numba.njit(cache=True)
-def _mask_range(points, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes, out, i0, i1):
-    """Rows ``i0 <= i < i1`` of the (P, M) mask (the serial kernel, and one parallel task)."""
-    for i in range(i0, i1):
-        px = np.float64(points[i, 0])
-        py = np.float64(points[i, 1])
-        pz = np.float64(points[i, 2])
-        # each row is cleared here rather than by np.zeros: one pass over the (P, M) output,
-        # first touched by the thread that fills it
-        out[i, :] = False
-        cell = _cell_of(px, py, grid_lo, grid_hi, inv_cell, nx, ny)
-        if cell < 0:
-            continue
-        for k in range(cell_start[cell], cell_start[cell + 1]):
-            j = cell_boxes[k]
-            if _inside(px, py, pz, params, j):
-                out[i, j] = True
+_PARALLEL_FROM = 4 * _BLOCK  # fewer points run on the calling thread only
 
 
 @numba.njit(cache=True, parallel=True)
@@ -243,8 +197,19 @@ def _first_box_cpu(points, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_star
     n = points.shape[0]
     nblocks = (n + _BLOCK - 1) // _BLOCK
     for blk in numba.prange(nblocks):
-        _first_box_range(points, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes, out,
-                         blk * _BLOCK, min(n, (blk + 1) * _BLOCK))
+        for i in range(blk * _BLOCK, min(n, (blk + 1) * _BLOCK)):
+            px = np.float64(points[i, 0])
+            py = np.float64(points[i, 1])
+            pz = np.float64(points[i, 2])
+            out[i] = -1
+            cell = _cell_of(px, py, grid_lo, grid_hi, inv_cell, nx, ny)
+            if cell < 0:
+                continue
+            for k in range(cell_start[cell], cell_start[cell + 1]):
+                j = cell_boxes[k]
+                if _inside(px, py, pz, params, j):
+                    out[i] = j
+                    break
 
 
 @numba.njit(cache=True, parallel=True)
@@ -252,8 +217,20 @@ def _mask_cpu(points, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, ce
     n = points.shape[0]
     nblocks = (n + _BLOCK - 1) // _BLOCK
     for blk in numba.prange(nblocks):
-        _mask_range(points, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes, out,
-                    blk * _BLOCK, min(n, (blk + 1) * _BLOCK))
+        for i in range(blk * _BLOCK, min(n, (blk + 1) * _BLOCK)):
+            px = np.float64(points[i, 0])
+            py = np.float64(points[i, 1])
+            pz = np.float64(points[i, 2])
+            # each row is cleared here rather than by np.zeros: one pass over the (P, M) output,
+            # first touched by the thread that fills it
+            out[i, :] = False
+            cell = _cell_of(px, py, grid_lo, grid_hi, inv_cell, nx, ny)
+            if cell < 0:
+                continue
+            for k in range(cell_start[cell], cell_start[cell + 1]):
+                j = cell_boxes[k]
+                if _inside(px, py, pz, params, j):
+                    out[i, j] = True
 
 
 def _run_cpu(points_np: np.ndarray, params: np.ndarray, mask: bool) -> np.ndarray:
@@ -265,13 +242,19 @@ def _run_cpu(points_np: np.ndarray, params: np.ndarray, mask: bool) -> np.ndarra
         return np.zeros((n, m), dtype=np.bool_) if mask else np.full(n, -1, dtype=np.int64)
     # both kernels write every output element
     out = np.empty((n, m), dtype=np.bool_) if mask else np.empty(n, dtype=np.int64)
-    grid = _build_grid(params)
-    if n < _PARALLEL_FROM or numba.get_num_threads() == 1:
-        # a few thousand points take tens of microseconds: waking the thread pool would cost more,
-        # and the serial kernel compiles several times faster than the parallel one (first call)
-        (_mask_range if mask else _first_box_range)(points_np, params, *grid, out, 0, n)
+    grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes = _build_grid(params)
+    kernel = _mask_cpu if mask else _first_box_cpu
+    args = (points_np, params, grid_lo, grid_hi, inv_cell, nx, ny, cell_start, cell_boxes, out)
+    if n < _PARALLEL_FROM:
+        # a few thousand points take tens of microseconds: waking the thread pool costs more
+        threads = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+            kernel(*args)
+        finally:
+            numba.set_num_threads(threads)
     else:
-        (_mask_cpu if mask else _first_box_cpu)(points_np, params, *grid, out)
+        kernel(*args)
     return out
 
 
