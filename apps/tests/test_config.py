@@ -9,6 +9,7 @@ import pytest
 import yaml
 
 from apro3d.app.config import MAX_BASE_DEPTH, ConfigError, apply_overrides, build, load_yaml, save_yaml, to_dict
+from apro3d.app.trainer import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -118,3 +119,41 @@ def test_round_trip_through_yaml(tmp_path):
     assert again == cfg
     assert to_dict(cfg)["model"]["classes"] == ["Car", "Cyclist"]
     assert not list((tmp_path / "out").glob("*.tmp"))
+
+
+def test_a_duplicate_key_is_an_error_naming_its_path_and_lines(tmp_path):
+    # PyYAML keeps the last of two equal keys without a word; a config must not change meaning that way
+    dup = tmp_path / "dup.yaml"
+    dup.write_text("model:\n  name: second\n  layers: [1]\n  name: apro3d\nepochs: 1\n")
+    with pytest.raises(ConfigError, match=r"dup\.yaml: model\.name: duplicate key \(line 4, first given on line 2\)"):
+        load_yaml(dup)
+    top = tmp_path / "top.yaml"
+    top.write_text("epochs: 1\nmodel: {name: second}\nepochs: 2\n")
+    with pytest.raises(ConfigError, match=r"top\.yaml: epochs: duplicate key \(line 3"):
+        load_yaml(top)
+    # the same key in two different mappings is no duplicate
+    ok = tmp_path / "ok.yaml"
+    ok.write_text("model: {name: second}\noptim: {lr: 0.1}\nother: [{name: a}, {name: b}]\n")
+    assert load_yaml(ok)["other"] == [{"name": "a"}, {"name": "b"}]
+
+
+@dataclass(frozen=True)
+class WithTrain:
+    train: TrainConfig = TrainConfig()
+
+
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("max_steps", 0, r"train\.max_steps: expected >= 1"),
+    ("max_steps", -3, r"train\.max_steps: expected >= 1"),
+    ("max_minutes", float("nan"), r"train\.max_minutes: expected a finite number > 0.*got nan"),
+    ("max_minutes", -1.0, r"train\.max_minutes: expected a finite number > 0.*got -1\.0"),
+    ("max_minutes", 0, r"train\.max_minutes: expected a finite number > 0"),
+    ("max_minutes", float("inf"), r"train\.max_minutes: expected a finite number > 0"),
+    ("log_every", 0, r"train\.log_every: expected >= 1"),
+])
+def test_train_section_values_that_cannot_run_are_errors_at_load(key, value, message):
+    """Before: max_steps 0 trained nothing, a NaN budget never stopped, log_every 0 raised
+    ZeroDivisionError after a whole training step."""
+    assert build(WithTrain, {"train": {key: 1}}).train == TrainConfig(**{key: 1})
+    with pytest.raises(ConfigError, match=message):
+        build(WithTrain, {"train": {key: value}})

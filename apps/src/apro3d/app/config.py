@@ -36,11 +36,38 @@ class ConfigError(ValueError):
     """A configuration problem, with the dotted path of the offending key."""
 
 
+def _duplicate_keys(node: yaml.Node, path: str = "") -> None:
+    """Raise on a mapping that names one key twice (PyYAML silently keeps the last one)."""
+    if isinstance(node, yaml.MappingNode):
+        seen: dict[tuple[str, str], yaml.Node] = {}
+        for key_node, value_node in node.value:
+            name = str(key_node.value) if isinstance(key_node, yaml.ScalarNode) else None
+            key_path = f"{path}.{name}" if path else str(name)
+            if name is not None and name != "<<":
+                ident = (key_node.tag, name)
+                if ident in seen:
+                    first = seen[ident].start_mark.line + 1
+                    raise ConfigError(f"{key_path}: duplicate key (line {key_node.start_mark.line + 1}, first "
+                                      f"given on line {first}); a key may appear once per mapping")
+                seen[ident] = key_node
+            _duplicate_keys(value_node, key_path)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _duplicate_keys(item, f"{path}[{i}]")
+
+
 def _read(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text())
+        text = path.read_text()
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        if root is not None:
+            try:
+                _duplicate_keys(root)
+            except ConfigError as exc:
+                raise ConfigError(f"{path}: {exc}") from None
+        data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from None
     if data is None:
@@ -202,7 +229,11 @@ def build(cls: type[T], data: Any, *, _path: str = "") -> T:
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: {exc}") from None
+        message = str(exc)
+        field_name = message.split(":", 1)[0]
+        if _path and field_name in fields:  # "max_steps: expected ..." -> "train.max_steps: expected ..."
+            raise ConfigError(f"{_path}.{message}") from None
+        raise ConfigError(f"{where}: {message}") from None
 
 
 def to_dict(obj: Any) -> Any:

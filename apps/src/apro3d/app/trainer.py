@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import math
 import os
 import signal
 import sys
@@ -49,6 +50,13 @@ class TrainConfig:
             raise ValueError(f"epochs: expected >= 1, got {self.epochs}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size: expected >= 1, got {self.batch_size}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps: expected >= 1 (or null for epochs x steps per epoch), got {self.max_steps}")
+        if self.max_minutes is not None and not (math.isfinite(self.max_minutes) and self.max_minutes > 0):
+            raise ValueError(f"max_minutes: expected a finite number > 0 (or null for no budget), "
+                             f"got {self.max_minutes}")
+        if self.log_every < 1:
+            raise ValueError(f"log_every: expected >= 1 (log every N-th step), got {self.log_every}")
 
 
 class EpochDataset:
