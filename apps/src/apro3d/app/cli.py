@@ -64,25 +64,26 @@ def cmd_eval(args) -> int:
     return 0
 
 
-def _read_points(path: Path, num_features: int):
-    import numpy as np
-
-    if not path.is_file():
-        raise UserError(f"points file not found: {path}")
-    size = path.stat().st_size
-    if size == 0 or size % (4 * num_features):
-        raise UserError(f"{path}: expected float32 points with {num_features} values each "
-                        f"({4 * num_features} bytes per point), got {size} bytes")
-    return np.fromfile(path, dtype="<f4").reshape(-1, num_features)
+def _output_folder(value: str | None, default: str) -> Path:
+    out = Path(value or default)
+    for parent in (out, *out.parents):
+        if parent.exists() and not parent.is_dir():
+            raise UserError(f"--out: expected a folder (new or existing), got {out}"
+                            + (" which is an existing file" if parent == out else f" under the file {parent}"))
+    return out
 
 
 def cmd_predict(args) -> int:
     import numpy as np
 
     from .detector import Detector
+    from .point_files import read_point_file
 
+    out = _output_folder(args.out, "out/predict")
     detector = Detector.from_checkpoint(args.checkpoint)
-    points = _read_points(Path(args.points), detector.config.model.rpn.num_point_features)
+    rpn = detector.config.model.rpn
+    point_format = args.point_format or ("nuscenes" if detector.config.data.kind == "nuscenes" else "kitti")
+    points = read_point_file(args.points, point_format, rpn.num_point_features, rpn.point_cloud_range)
     calib = None
     if args.calib:
         from apro3d.datasets3d.kitti.calibration import Calibration
@@ -91,9 +92,8 @@ def cmd_predict(args) -> int:
         shape = tuple(args.image_shape)
         points = points[calib.fov_mask(points, shape)]
     dets = detector.predict(points)
-    out = Path(args.out or "out/predict")
     out.mkdir(parents=True, exist_ok=True)
-    stem = Path(args.points).stem
+    stem = Path(args.points).stem.removesuffix(".pcd")
     _write_json(out / f"{stem}.json", {"frame": stem, "detections": dets.to_json()})
     written = [out / f"{stem}.json"]
     if calib is not None:
@@ -209,12 +209,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("predict", help="detect objects in one point-cloud file (.bin float32)")
+    p = sub.add_parser("predict", help="detect objects in one point-cloud file (.bin float32)",
+                       description="Detect objects in one raw LiDAR scan. The file is checked against "
+                       "--point-format (record size, finite values, intensity range, share of points in the "
+                       "model's point-cloud range) and refused when it does not look like one.")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("points")
     p.add_argument("--calib", help="KITTI calib file: FOV crop and KITTI result lines")
     p.add_argument("--image-shape", type=int, nargs=2, default=(375, 1242), metavar=("H", "W"))
-    p.add_argument("--out")
+    p.add_argument("--point-format", choices=["kitti", "nuscenes"],
+                   help="layout of the points file: kitti = float32 x, y, z, intensity in [0, 1]; nuscenes = "
+                   "float32 x, y, z, intensity in [0, 255], ring (.pcd.bin). Default: that of the model's "
+                   "training data")
+    p.add_argument("--out", help="output folder (default: out/predict)")
     p.add_argument("--render", action="store_true", help="also write a BEV PNG and a .glb scene")
     p.set_defaults(func=cmd_predict)
 
@@ -244,7 +251,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (UserError, ConfigError, CheckpointError, ValueError, FileNotFoundError) as exc:
+    except (UserError, ConfigError, CheckpointError, ValueError, FileNotFoundError, FileExistsError,
+            NotADirectoryError) as exc:
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"apro3d: error: {message}", file=sys.stderr)
         return 2
