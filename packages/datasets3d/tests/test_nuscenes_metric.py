@@ -360,6 +360,16 @@ def test_ego_position_from_gt_ego_translation_and_full_submission():
     (lambda b: b.update(attribute_name="vehicle.flying"), "field 'attribute_name'"),
     (lambda b: b.update(detection_score=float("nan")), "field 'detection_score'"),
     (lambda b: b.update(rotation=[0, 0, 0, 0]), "field 'rotation'"),
+    # JSON types the devkit's result format does not allow; numpy would convert the first four quietly
+    (lambda b: b.update(detection_score="0.95"), "field 'detection_score': expected a finite number, got '0.95'"),
+    (lambda b: b.update(detection_score=True), "field 'detection_score': expected a finite number, got True"),
+    (lambda b: b.update(translation=[10.0, "0", 0.0]), "field 'translation': expected a list of 3 finite numbers"),
+    (lambda b: b.update(size=[1.0, True, 1.5]), "field 'size'"),
+    (lambda b: b.update(num_pts="12"), "field 'num_pts': expected an integer"),
+    # unhashable names: a TypeError traceback before
+    (lambda b: b.update(detection_name=["car"]), r"field 'detection_name': expected one of \['car'"),
+    (lambda b: b.update(attribute_name={"a": 1}), "field 'attribute_name'"),
+    (lambda b: b.update(detection_name=True), "field 'detection_name'"),
 ])
 def test_bad_prediction_boxes_are_named(mutate, message):
     gt = {"s1": [box("car", 10.0, 0.0)]}

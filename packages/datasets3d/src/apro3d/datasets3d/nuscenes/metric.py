@@ -104,6 +104,15 @@ class _Boxes:
             self.attr, self.num_pts, self.ego_translation)))
 
 
+def _is_number_type(t: type) -> bool:
+    """A JSON number (or a numpy one, from the Python API); never a bool or a string."""
+    return issubclass(t, (int, float, np.integer, np.floating)) and not issubclass(t, (bool, np.bool_))
+
+
+def _is_count_type(t: type) -> bool:
+    return issubclass(t, (int, np.integer)) and not issubclass(t, (bool, np.bool_))
+
+
 def _bad(what: str, token: str, i: int, key: str, expected: str, got: Any) -> ValueError:
     shown = repr(got)
     if len(shown) > 80:
@@ -118,8 +127,7 @@ def _check_box(what: str, token: str, i: int, box: Any, is_gt: bool) -> None:
 
     def numbers(key: str, n: int, finite: bool = True, positive: bool = False) -> None:
         v = box.get(key, "missing")
-        ok = isinstance(v, (list, tuple)) and len(v) == n and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        ok = isinstance(v, (list, tuple)) and len(v) == n and all(_is_number_type(type(x)) for x in v)
         if ok and finite:
             ok = all(math.isfinite(x) for x in v)
         if ok and positive:
@@ -134,16 +142,17 @@ def _check_box(what: str, token: str, i: int, box: Any, is_gt: bool) -> None:
     if not any(box["rotation"]):
         raise _bad(what, token, i, "rotation", "a non-zero quaternion [w, x, y, z]", box["rotation"])
     numbers("velocity", 2, finite=False)
-    if box.get("detection_name") not in _NAME_INDEX:
-        raise _bad(what, token, i, "detection_name", f"one of {list(DETECTION_NAMES)}",
-                   box.get("detection_name"))
-    if box.get("attribute_name", "missing") not in _ATTR_INDEX:
+    name = box.get("detection_name")
+    if not isinstance(name, str) or name not in _NAME_INDEX:
+        raise _bad(what, token, i, "detection_name", f"one of {list(DETECTION_NAMES)}", name)
+    attr = box.get("attribute_name", "missing")
+    if not isinstance(attr, str) or attr not in _ATTR_INDEX:
         raise _bad(what, token, i, "attribute_name", f"'' or one of {list(ATTRIBUTE_NAMES)}",
                    box.get("attribute_name", "missing"))
     score = box.get("detection_score", -1.0 if is_gt else "missing")
-    if isinstance(score, bool) or not isinstance(score, (int, float)) or not math.isfinite(score):
+    if not _is_number_type(type(score)) or not math.isfinite(score):
         raise _bad(what, token, i, "detection_score", "a finite number", score)
-    if "num_pts" in box and (isinstance(box["num_pts"], bool) or not isinstance(box["num_pts"], int)):
+    if "num_pts" in box and not _is_count_type(type(box["num_pts"])):
         raise _bad(what, token, i, "num_pts", "an integer", box["num_pts"])
     if "ego_translation" in box:
         numbers("ego_translation", 3)
@@ -153,6 +162,9 @@ def _parse(what: str, mapping: Mapping[str, Sequence[Mapping]], sample_ids: Mapp
            is_gt: bool, max_boxes: int) -> _Boxes:
     tokens: list[int] = []
     trans, size, rot, vel, names, scores, attrs, pts, ego = [], [], [], [], [], [], [], [], []
+    # JSON types seen in the numeric fields: numpy would quietly turn "0.95" into 0.95 and true into 1.0
+    number_types: set[type] = set()
+    count_types: set[type] = set()
     all_ego = True
     for token, boxes in mapping.items():
         if not isinstance(boxes, (list, tuple)):
@@ -172,10 +184,15 @@ def _parse(what: str, mapping: Mapping[str, Sequence[Mapping]], sample_ids: Mapp
                 attrs.append(_ATTR_INDEX[box["attribute_name"]])
                 scores.append(box["detection_score"] if not is_gt else box.get("detection_score", -1.0))
                 pts.append(box.get("num_pts", -1))
+                number_types.update(map(type, box["translation"]), map(type, box["size"]),
+                                    map(type, box["rotation"]), map(type, box["velocity"]))
+                number_types.add(type(scores[-1]))
+                count_types.add(type(pts[-1]))
                 e = box.get("ego_translation")
                 if e is None:
                     all_ego = False
                 else:
+                    number_types.update(map(type, e))
                     ego.append(e)
         except (KeyError, TypeError):
             for i, box in enumerate(boxes):
@@ -184,6 +201,8 @@ def _parse(what: str, mapping: Mapping[str, Sequence[Mapping]], sample_ids: Mapp
         tokens.extend([sid] * len(boxes))
     n = len(tokens)
     try:
+        if not all(map(_is_number_type, number_types)) or not all(map(_is_count_type, count_types)):
+            raise ValueError
         out = _Boxes(
             sample=np.asarray(tokens, dtype=np.int64),
             translation=np.asarray(trans, dtype=np.float64).reshape(n, 3),
