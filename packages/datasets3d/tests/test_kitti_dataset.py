@@ -212,3 +212,54 @@ def test_argument_errors(kitti_samples, tmp_path):
     (tmp_path / "ImageSets" / "train.txt").write_text("000001\nfoo bar\n")
     with pytest.raises(ValueError, match=r"train\.txt, line 2"):
         KittiDataset(tmp_path)
+
+
+def _warnings_of(call):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = call()
+    return result, [str(w.message) for w in caught if "image shape" not in str(w.message)]
+
+
+def test_nan_points_and_an_empty_scan_warn_with_the_file_name(kitti_samples, tmp_path):
+    """Before: NaN coordinates went into the model without a word, an empty scan likewise."""
+    root = _copy_frame(kitti_samples, tmp_path)
+    bin_path = root / "training/velodyne/000003.bin"
+    points = read_velodyne(bin_path)
+    clean, messages = _warnings_of(lambda: KittiDataset(root).read_frame("000003"))
+    assert messages == [] and len(clean.points) == len(points)
+    bad = points.copy()
+    bad[[5, 9], 2] = np.nan
+    bad[11, 0] = np.inf
+    bad.tofile(bin_path)
+    frame, messages = _warnings_of(lambda: KittiDataset(root).read_frame("000003"))
+    assert messages == [f"{bin_path}: 3 of {len(points)} points have NaN or inf values; they are dropped"]
+    np.testing.assert_array_equal(frame.points, np.delete(points, [5, 9, 11], axis=0))
+    bin_path.write_bytes(b"")
+    frame, messages = _warnings_of(lambda: KittiDataset(root)[0])
+    assert len(frame.points) == 0 and len(messages) == 1
+    assert messages[0].startswith(f"{bin_path}: empty scan")
+
+
+def test_unknown_classes_are_counted_and_reported_once(kitti_samples, tmp_path):
+    """Before: a label of an unknown type (a typo, another dataset's class) vanished silently."""
+    root = _copy_frame(kitti_samples, tmp_path)
+    shutil.copy(kitti_samples / "training/velodyne/000003.bin", root / "training/velodyne/000010.bin")
+    shutil.copy(kitti_samples / "training/calib/000003.txt", root / "training/calib/000010.txt")
+    label = root / "training/label_2/000003.txt"
+    car = label.read_text().splitlines()[0]
+    assert car.startswith("Car ")
+    label.write_text("\n".join([car, "car" + car[3:], "Bus" + car[3:], "car" + car[3:]]) + "\n")
+    (root / "training/label_2/000010.txt").write_text("Bus" + car[3:] + "\n" + car + "\n")
+    (root / "ImageSets" / "train.txt").write_text("000003\n000010\n")
+    ds = KittiDataset(root, classes=("Car",))
+    _, first = _warnings_of(lambda: ds[0])
+    assert len(first) == 1 and first[0].startswith(f"{label}: objects of unknown class 'Bus' (1), 'car' (2)")
+    frame, second = _warnings_of(lambda: (ds[1], ds[0], ds[1])[0])
+    assert second == []  # reported once
+    assert dict(ds.unknown_classes) == {"car": 2, "Bus": 2}  # each file counted once, however often read
+    assert list(frame.names) == ["Car"]
+    # KITTI's own types and the trained classes are known
+    both = KittiDataset(root, classes=("Car", "Bus"))
+    _warnings_of(lambda: (both[0], both[1]))
+    assert dict(both.unknown_classes) == {"car": 2}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -47,6 +48,11 @@ def predict_split(detector: Detector, split: str, out_dirs: dict[str, Path], *, 
         ids.extend(f.frame_id for f in frames)
         if progress is not None:
             progress(len(ids), len(dataset))
+    unknown = getattr(dataset, "unknown_classes", None)
+    if unknown:
+        names = ", ".join(f"{n!r}: {c}" for n, c in sorted(unknown.items()))
+        warnings.warn(f"split {split!r}: {sum(unknown.values())} labelled objects of unknown classes ({names}) "
+                      "were not scored", stacklevel=2)
     return ids
 
 

@@ -22,6 +22,7 @@ import json
 import os
 import struct
 import warnings
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -32,11 +33,13 @@ from apro3d.datasets3d.frame import Frame
 from apro3d.datasets3d.kitti.calibration import Calibration
 from apro3d.datasets3d.kitti.labels import KittiLabels, read_label_file
 
-__all__ = ["KittiDataset", "kitti_difficulty", "read_velodyne", "read_png_shape", "read_road_plane",
+__all__ = ["KittiDataset", "KITTI_TYPES", "kitti_difficulty", "read_velodyne", "read_png_shape", "read_road_plane",
            "DEFAULT_IMAGE_SHAPE"]
 
 DEFAULT_IMAGE_SHAPE = (375, 1242)  # (height, width) of most KITTI image_2 frames
 DEFAULT_CLASSES = ("Car", "Pedestrian", "Cyclist")
+#: the object types of the official KITTI devkit's label format
+KITTI_TYPES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
 
 # The official difficulty levels: minimum 2D box height (px), maximum occlusion level and truncation.
 _MIN_HEIGHT = (40.0, 25.0, 25.0)
@@ -178,6 +181,16 @@ class KittiDataset:
         self.default_image_shape = _shape_from_entry(default_image_shape, "default_image_shape")
         self._image_shapes = self._load_image_shapes(image_shapes)
         self._warned_default = False
+        self._unknown_by_frame: dict[str, Counter] = {}
+
+    @property
+    def unknown_classes(self) -> Counter:
+        """Objects of a type that is neither a KITTI type nor one of ``classes``, per type name, over the
+        distinct frames read so far (they are not trained on; the metric does not score them)."""
+        total: Counter = Counter()
+        for counts in self._unknown_by_frame.values():
+            total.update(counts)
+        return total
 
     # ---------------------------------------------------------------- set-up
     @staticmethod
@@ -260,7 +273,16 @@ class KittiDataset:
         ``meta["dontcare_bbox"]`` (D, 4), the road plane (rect frame) in ``meta["road_plane"]`` where
         ``planes/`` has one. No augmentation, no crop."""
         frame_id = str(frame_id)
-        points = read_velodyne(self.folder / self.velodyne / f"{frame_id}.bin")
+        scan = self.folder / self.velodyne / f"{frame_id}.bin"
+        points = read_velodyne(scan)
+        finite = np.isfinite(points).all(axis=1)
+        if not finite.all():
+            warnings.warn(f"{scan}: {int((~finite).sum())} of {len(points)} points have NaN or inf values; "
+                          "they are dropped", stacklevel=2)
+            points = points[finite]
+        if len(points) == 0:
+            warnings.warn(f"{scan}: empty scan (no points with finite values); the frame has no detections",
+                          stacklevel=2)
         calib = Calibration.from_file(self.folder / "calib" / f"{frame_id}.txt")
         label_file = self.folder / "label_2" / f"{frame_id}.txt"
         if label_file.is_file():
@@ -269,6 +291,7 @@ class KittiDataset:
             labels = KittiLabels.empty()
         else:
             raise FileNotFoundError(f"KITTI label file not found: {label_file}")
+        self._count_unknown_classes(frame_id, labels, label_file)
         care = labels.type != "DontCare"
         dont_care = labels[~care]
         labels = labels[care]
@@ -285,6 +308,18 @@ class KittiDataset:
             calib=calib, image_shape=self.image_shape(frame_id), annotations=annotations,
             meta=self._meta(frame_id, dont_care, label_file),
         )
+
+    def _count_unknown_classes(self, frame_id: str, labels: KittiLabels, label_file: Path) -> None:
+        unknown = ~np.isin(labels.type, KITTI_TYPES + self.classes)
+        if not unknown.any():
+            return
+        counts = Counter(str(t) for t in labels.type[unknown])
+        if not self._unknown_by_frame:
+            names = ", ".join(f"{n!r} ({c})" for n, c in sorted(counts.items()))
+            warnings.warn(f"{label_file}: objects of unknown class {names}: neither a KITTI type nor one "
+                          f"of classes {list(self.classes)}; they are neither trained on nor scored (counted in "
+                          "KittiDataset.unknown_classes; further files are not warned about)", stacklevel=3)
+        self._unknown_by_frame[frame_id] = counts
 
     def _meta(self, frame_id: str, dont_care: KittiLabels, label_file: Path) -> dict:
         meta = {"dontcare_bbox": dont_care.bbox.astype(np.float32), "label_file": str(label_file)}
