@@ -139,6 +139,25 @@ def test_unknown_config_key(tmp_path, capsys):
     assert "epochz" in _error_line(capsys)
 
 
+@pytest.mark.parametrize(("setting", "message"), [
+    ("train.log_every=0", "train.log_every: expected >= 1"),  # a ZeroDivisionError after one step before
+    ("train.max_steps=0", "train.max_steps: expected >= 1"),
+    ("train.max_minutes=.nan", "train.max_minutes: expected a finite number > 0"),
+    ("train.max_minutes=-2", "train.max_minutes: expected a finite number > 0"),
+])
+def test_train_values_that_cannot_run_are_one_error_line_before_training(setting, message, tmp_path, capsys):
+    assert main(["train", str(CONFIG), "--out", str(tmp_path / "run"), "--set", setting]) == 2
+    assert message in _error_line(capsys)
+    assert not (tmp_path / "run" / "train_log.jsonl").exists()
+
+
+def test_a_duplicate_yaml_key_is_one_error_line(tmp_path, capsys):
+    dup = tmp_path / "dup.yaml"
+    dup.write_text(f"_base_: {CONFIG}\ntrain:\n  epochs: 1\n  epochs: 3\n")
+    assert main(["train", str(dup), "--out", str(tmp_path / "run")]) == 2
+    assert "train.epochs: duplicate key (line 4, first given on line 3)" in _error_line(capsys)
+
+
 def test_checkpoint_of_another_architecture(tmp_path, capsys):
     from apro3d.app.checkpoint import save_checkpoint
 

@@ -165,7 +165,8 @@ def test_parameter_counts_equal_openpcdet(reference_dir):
             listed[key.split(".")[0]] = listed.get(key.split(".")[0], 0) + math.prod(dims)
     assert listed["backbone_3d"] == 1_922_784 and listed["point_head"] == 68
     assert count(rpn) == sum(v for k, v in listed.items() if k != "roi_head") == 6_536_556
-    assert sum(listed.values()) == 63_814_772
+    # the whole model (with PartA2FCHead, which lives in roi_refiners) is counted as built in
+    # tests/test_parameter_counts.py: 63,814,772
 
 
 def test_openpcdet_state_dict_loads_key_by_key(reference_dir):

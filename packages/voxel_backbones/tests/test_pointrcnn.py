@@ -94,7 +94,8 @@ def test_parameter_counts_are_openpcdets(reference_dir):
     n_head = sum(p.numel() for p in rpn.point_head.parameters())
     assert (n_backbone, n_head) == (3_007_632, 201_483)
     assert (sections["backbone_3d"], sections["point_head"]) == (n_backbone, n_head)
-    assert n_backbone + n_head + sections["roi_head"] == 4_038_819
+    # the whole model (with PointRCNNHead, from roi_refiners) is counted as built in
+    # tests/test_parameter_counts.py: 4,038,819
 
 
 def test_openpcdet_state_dict_loads_key_by_key(reference_dir):
