@@ -95,18 +95,19 @@ def _train(det: TwoStageDetector, points, gt, steps: int, rpn_lr: float, refiner
     return losses
 
 
-def _recall(frame_boxes, gt, threshold: float) -> tuple[float, list[float]]:
-    """Share of the GT boxes that some box of their frame reaches at BEV IoU >= threshold, and each GT
-    box's best IoU. On the proposals and on every proposal's refined box (before the score threshold
-    and NMS) this is OpenPCDet's ``recall_roi`` / ``recall_rcnn`` for two-stage models
-    (``generate_recall_record``), with BEV IoU; on the final detections, recall after NMS."""
+def _recall(frame_boxes, gt, threshold: float, iou=iou_3d) -> tuple[float, list[float]]:
+    """Share of the GT boxes whose best IoU with a box of their frame is strictly above ``threshold``,
+    and each GT box's best IoU. With ``iou_3d`` (the default), on the proposals and on every proposal's
+    refined box (before the score threshold and NMS), this is OpenPCDet's ``recall_roi_<t>`` /
+    ``recall_rcnn_<t>`` for two-stage models (``Detector3DTemplate.generate_recall_record``: 3D IoU of
+    ``rois`` and of the pre-NMS box predictions with the GT, ``max over boxes > t``)."""
     hit, total, best = 0, 0, []
     for b, d in enumerate(frame_boxes):
         g = gt.boxes[b][gt.valid[b]]
         total += len(g)
         if len(g):
-            m = iou_bev(d[:, :7], g).max(0).values if len(d) else torch.zeros(len(g))
-            hit += int((m >= threshold).sum())
+            m = iou(d[:, :7], g).max(0).values if len(d) else torch.zeros(len(g))
+            hit += int((m > threshold).sum())
             best += m.tolist()
     return hit / total, best
 
@@ -114,10 +115,12 @@ def _recall(frame_boxes, gt, threshold: float) -> tuple[float, list[float]]:
 @pytest.mark.slow
 def test_pointrcnn_overfits_two_frames():
     """PointRCNN (RPN + its own head) trained 350 steps end to end: the loss falls below a quarter of
-    its start; recall 1.0 at BEV IoU 0.7 as OpenPCDet records it for two-stage models (``recall_roi``
-    and ``recall_rcnn``: the eval-mode proposals, and each proposal's refined box, before the score
-    threshold and NMS); and after post-processing (score >= 0.1, NMS 0.1) every car still detected at
-    BEV IoU >= 0.5.
+    its start; OpenPCDet's recall at 0.7 is 1.0 (``recall_roi_0.7`` and ``recall_rcnn_0.7`` of
+    ``generate_recall_record``: every car has an eval-mode proposal, and a refined box of some proposal
+    before the score threshold and NMS, at 3D IoU strictly above 0.7); and after post-processing
+    (score >= 0.1, NMS 0.1) every car is still detected at BEV IoU above 0.5 (not an OpenPCDet record).
+    The figures measured below were BEV IoU (this test's earlier definition); the 3D figures of this
+    definition were not measured when it changed.
 
     Why not 0.7 after NMS: the head's confidence is PointRCNN's ``cls`` type (label 1 above 3D IoU
     0.6, 0 below 0.45, no loss in between), so it says "car or not" and does not rank localisation;
@@ -145,7 +148,7 @@ def test_pointrcnn_overfits_two_frames():
     recall_rcnn, best_rcnn = _recall([refined.boxes[b][refined.valid[b]] for b in range(2)], gt, 0.7)
     assert recall_roi == 1.0, best_roi
     assert recall_rcnn == 1.0, best_rcnn
-    recall_final, best_final = _recall([d.boxes for d in det.predict(points, 2)], gt, 0.5)
+    recall_final, best_final = _recall([d.boxes for d in det.predict(points, 2)], gt, 0.5, iou=iou_bev)
     assert recall_final == 1.0, best_final
 
 
