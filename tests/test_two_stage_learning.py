@@ -2,8 +2,9 @@
 
 What is asserted: the summed loss falls below half its start, the refinement classification loss
 falls, the RPN (eval mode) finds the objects and the refined boxes of those proposals overlap their
-objects (mean 3D IoU > 0.5). What issue 5 asked for and is NOT asserted, because it does not hold in
-this budget: refined mean IoU > proposals' mean IoU. On two frames the RPN overfits within ~20 steps
+objects (mean 3D IoU > 0.5) and lose at most 0.05 of mean IoU against their own proposals (paired, same
+run). What issue 5 asked for is an xfail (not strict) here, because it does not hold in this budget: refined
+mean IoU >= proposals' mean IoU. On two frames the RPN overfits within ~20 steps
 (eval-mode proposals at 0.68-0.86 IoU), so the refiner's sampled training ROIs are near-perfect and
 it learns no corrections; in every run tried (20-80 steps, several learning rates, random test-time
 pooling) the refined IoU trailed the proposals' by 0.003-0.04. The improvement is asserted instead on
@@ -101,8 +102,10 @@ def _detector():
     return det
 
 
-@pytest.mark.slow
-def test_second_plus_rfe_train_end_to_end():
+@pytest.fixture(scope="module")
+def trained_on_two_frames():
+    """SECOND + RFE trained STEPS steps on the 2 frames; the losses, then the eval-mode proposals and
+    refined boxes of the proposals that found an object, paired per proposal (same run)."""
     torch.manual_seed(0)
     points, gt = _frames()
     assert int(gt.valid.sum()) >= 4
@@ -121,8 +124,8 @@ def test_second_plus_rfe_train_end_to_end():
         opt.step()
         if first is None:
             first, first_cls = float(out.loss.detach()), float(out.losses["refiner.refine_cls"].detach())
-    assert float(out.loss.detach()) < 0.5 * first
-    assert float(out.losses["refiner.refine_cls"].detach()) < 0.5 * first_cls
+    losses = {"first": first, "first_cls": first_cls, "last": float(out.loss.detach()),
+              "last_cls": float(out.losses["refiner.refine_cls"].detach())}
     det.eval()
     with torch.no_grad():
         res = det(points, 2)
@@ -135,8 +138,28 @@ def test_second_plus_rfe_train_end_to_end():
         matched = best > 0.3  # proposals that found an object
         iou_props += best[matched].tolist()
         iou_refined += iou_3d_aligned(refined.boxes[b][v][matched], g[arg[matched]]).tolist()
+    return losses, np.array(iou_props), np.array(iou_refined)
+
+
+@pytest.mark.slow
+def test_second_plus_rfe_train_end_to_end(trained_on_two_frames):
+    losses, iou_props, iou_refined = trained_on_two_frames
+    assert losses["last"] < 0.5 * losses["first"]
+    assert losses["last_cls"] < 0.5 * losses["first_cls"]
     assert len(iou_props) >= 4, "the RPN found too few objects to judge the refinement"
     assert np.mean(iou_refined) > 0.5, (np.mean(iou_refined), np.mean(iou_props))
+    # a refiner that degrades boxes fails here whatever their IoU: paired with its own proposals, the
+    # refined boxes lose at most 0.05 of mean IoU (the runs in the docstring trailed by 0.003-0.04)
+    assert np.mean(iou_refined) >= np.mean(iou_props) - 0.05, (np.mean(iou_refined), np.mean(iou_props))
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=False, reason="on two frames the RPN overfits first (proposals at 0.68-0.86 IoU) and "
+                   "the refiner learns no corrections: refined mean IoU trailed the proposals' by 0.003-0.04 in "
+                   "every run tried; the improvement is asserted on held-out frames below")
+def test_refined_boxes_are_at_least_as_good_as_their_proposals(trained_on_two_frames):
+    _, iou_props, iou_refined = trained_on_two_frames
+    assert np.mean(iou_refined) >= np.mean(iou_props), (np.mean(iou_refined), np.mean(iou_props))
 
 
 @pytest.mark.slow
