@@ -38,14 +38,26 @@ def _log_steps(run: Path) -> list[int]:
     return [json.loads(line)["step"] for line in (run / "train_log.jsonl").read_text().splitlines()]
 
 
-def _assert_all_rows_scored(report: dict, experiment: str) -> None:
+def _assert_all_rows_scored(report: dict, experiment: str, out: Path, world: Path, seed: int = 0) -> None:
+    """Every row scored, and each cell is the official metric of the KITTI result files its run wrote
+    (result files -> metrics.json -> report, none of them read from something else)."""
+    from apro3d.datasets3d.kitti.metric import evaluate
+
     failed = {r["key"]: r["failed"][0]["error"] for r in report["rows"] if r["failed"]}
     assert not failed, f"{experiment}: rows failed: {failed}"
     assert [r["key"] for r in report["rows"]] == [m.key for m in EXPERIMENTS[experiment].methods]
+    columns = report["columns"]
+    classes = sorted({c["class"] for c in columns})
     for row in report["rows"]:
         assert row["n"] == 1
-        for cell in row["values"].values():
-            assert 0.0 <= cell["mean"] <= 100.0
+        run = out / experiment / row["key"] / f"seed{seed}"
+        saved = json.loads((run / "metrics.json").read_text())["final"]
+        rescored = evaluate(world / "training" / "label_2", run / "eval" / "final", ["000002", "000003"],
+                            classes=classes)
+        for col in columns:
+            want = rescored[col["class"]]["3d"]["R40"][col["difficulty"]]
+            assert saved[col["class"]]["3d"]["R40"][col["difficulty"]] == pytest.approx(want), (row["key"], col)
+            assert row["values"][col["key"]]["mean"] == pytest.approx(want), (row["key"], col)
     for gain in report["gains"]:
         assert gain["n"] == 1, gain["label"]
 
@@ -56,7 +68,7 @@ def test_each_experiment_end_to_end_on_a_tiny_budget(experiment, tiny_world, tmp
     """Every row must train and score (rpn-swap's Part-A2 and PointRCNN rows included)."""
     report = run_experiment(experiment, root=str(tiny_world), epochs=1, seeds=[0], out=tmp_path,
                             overrides=[*TINY, "train.max_steps=2"], bn_batches=1, log=lambda *_: None)
-    _assert_all_rows_scored(report, experiment)
+    _assert_all_rows_scored(report, experiment, tmp_path, tiny_world)
     for m in EXPERIMENTS[experiment].methods:
         run = tmp_path / experiment / m.key / "seed0"
         assert _log_steps(run) == [1, 2]
@@ -106,7 +118,7 @@ def test_interrupted_run_continues_exactly_and_finished_runs_are_skipped(tiny_wo
     assert (vector / "metrics.json").stat().st_mtime_ns == finished
     assert _log_steps(multihead) == [1, 2, 3, 4]  # continued from last.pt, not restarted
     assert json.loads((multihead / "metrics.json").read_text())["steps"] == 4
-    _assert_all_rows_scored(report, "attention")
+    _assert_all_rows_scored(report, "attention", tmp_path, tiny_world)
 
 
 @pytest.mark.slow
@@ -138,7 +150,7 @@ def test_torchrun_two_gloo_processes(tiny_world, tmp_path):
         capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     report = json.loads((tmp_path / "attention" / "report.json").read_text())
-    _assert_all_rows_scored(report, "attention")
+    _assert_all_rows_scored(report, "attention", tmp_path, tiny_world)
     for key in ("vector", "multihead"):
         run = tmp_path / "attention" / key / "seed0"
         assert _log_steps(run) == [1]  # 2 frames / (2 processes x 1) = 1 step, logged once (rank 0)

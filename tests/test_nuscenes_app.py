@@ -50,6 +50,28 @@ def test_train_and_evaluate_on_synthetic_nuscenes(tmp_path):
     assert main(["eval", "--checkpoint", str(out / "last.pt"), "--out", str(tmp_path / "ev"),
                  "--save-json", str(tmp_path / "m.json")]) == 0
     metrics = json.loads((tmp_path / "m.json").read_text())
-    assert 0.0 <= metrics["mean_ap"] <= 1.0 and 0.0 <= metrics["nd_score"] <= 1.0
-    submission = json.loads((tmp_path / "ev" / "final" / "results_nusc.json").read_text())
+    submission_file = tmp_path / "ev" / "final" / "results_nusc.json"
+    submission = json.loads(submission_file.read_text())
     assert set(submission) == {"meta", "results"} and len(submission["results"]) == 2
+
+    from apro3d.datasets3d.nuscenes.ground_truth import ground_truth_from_tables
+    from apro3d.datasets3d.nuscenes.metric import evaluate_split, load_json_boxes
+    from apro3d.datasets3d.nuscenes.splits import split_scenes
+    from apro3d.datasets3d.nuscenes.tables import NuScenesTables
+
+    # the saved metrics are the metric of the submission eval wrote, re-read from its file
+    again = evaluate_split(root, "v1.0-mini", "mini_val", load_json_boxes(submission_file))
+    for key in ("mean_ap", "nd_score", "mean_dist_aps", "tp_errors"):
+        assert json.dumps(again[key], sort_keys=True) == json.dumps(metrics[key], sort_keys=True), key
+    # and the same metric, on the same split, gives a perfect submission (the ground truth) AP 1
+    tables = NuScenesTables(root, "v1.0-mini")
+    gt = ground_truth_from_tables(tables, tables.samples_in_scenes(split_scenes("mini_val")))
+    # (GT boxes without LiDAR points are not scored by the metric, so a prediction there would be an FP)
+    perfect = {token: [dict(b, detection_score=1.0) for b in boxes if b.get("num_pts", 1) > 0]
+               for token, boxes in gt["results"].items()}
+    present = {b["detection_name"] for boxes in perfect.values() for b in boxes}
+    assert present
+    scored = evaluate_split(root, "v1.0-mini", "mini_val", {"results": perfect})
+    for name in present:
+        assert scored["mean_dist_aps"][name] == pytest.approx(1.0, abs=1e-9), name
+    assert all(metrics["mean_dist_aps"][name] <= scored["mean_dist_aps"][name] for name in present)
