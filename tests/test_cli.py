@@ -68,8 +68,9 @@ def test_eval_and_predict_with_render(trained, tiny_data, tmp_path, capsys):
                  "--save-json", str(metrics)]) == 0
     res = json.loads(metrics.read_text())
     assert set(res) == {"Car", "Pedestrian", "Cyclist"}
-    assert 0.0 <= res["Car"]["3d"]["R40"]["moderate"] <= 100.0
     assert sorted(p.name for p in (tmp_path / "ev" / "final").iterdir()) == ["000002.txt", "000003.txt"]
+    # the saved metrics are the official metric of the result files eval wrote (not of something else)
+    assert res == _rescored(tiny_data, tmp_path / "ev" / "final")
 
     bin_path = tiny_data / "training" / "velodyne" / "000002.bin"
     calib = tiny_data / "training" / "calib" / "000002.txt"
@@ -88,6 +89,82 @@ def test_eval_and_predict_with_render(trained, tiny_data, tmp_path, capsys):
 
     scene = trimesh.load(out / "000002.glb")
     assert (out / "000002.glb").read_bytes()[:4] == b"glTF" and len(scene.geometry) >= 1
+
+
+def _rescored(root: Path, result_dir: Path) -> dict:
+    """The official KITTI metric of the result files in ``result_dir`` (the val frames 000002, 000003),
+    through JSON like the saved metrics."""
+    from apro3d.datasets3d.kitti.metric import evaluate
+
+    res = evaluate(root / "training" / "label_2", result_dir, ["000002", "000003"],
+                   classes=["Car", "Pedestrian", "Cyclist"])
+    return json.loads(json.dumps(res))
+
+
+@pytest.mark.slow
+def test_eval_of_a_perfect_detector_scores_100(tiny_data, tmp_path, monkeypatch):
+    """The whole eval path (frames -> detections -> KITTI result files in the camera frame -> the
+    official metric) with the model replaced by an oracle that returns each val frame's labelled
+    objects scores exactly what the label files themselves score as results; a wrong frame conversion,
+    frame order or label folder scores less. The untrained model, through the same path, scores below."""
+    from apro3d.app import evaluation
+    from apro3d.app.detector import Detector, FrameDetections
+    from apro3d.app.experiment import load_config
+
+    detector = Detector.from_config(load_config(CONFIG, [f"data.root={tiny_data}"]))
+    untrained = evaluation.evaluate_split(detector, "val", tmp_path / "untrained")["final"]
+    opened, batches = {}, []
+    real_open, real_collate = evaluation.open_split, evaluation.collate_frames
+
+    def spy_open(*args, **kwargs):
+        opened["dataset"] = real_open(*args, **kwargs)
+        return opened["dataset"]
+
+    def spy_collate(frames):
+        batches.append(list(frames))
+        return real_collate(frames)
+
+    issued = []
+
+    def oracle(det, points, batch_size):
+        out = []
+        for frame in batches[-1]:
+            full = opened["dataset"].read_frame(frame.frame_id)  # every labelled object, uncropped
+            keep = np.isin(full.names, det.class_names)
+            names = full.names[keep]
+            labels = np.array([det.class_names.index(n) for n in names], dtype=np.int64)
+            # distinct scores: the official metric traces its precision/recall curve through the scores
+            scores = 0.99 - 0.01 * np.arange(len(issued), len(issued) + len(names), dtype=np.float32)
+            issued.extend(names)
+            out.append(FrameDetections(full.boxes[keep, :7], scores, labels, names))
+        return out
+
+    monkeypatch.setattr(evaluation, "open_split", spy_open)
+    monkeypatch.setattr(evaluation, "collate_frames", spy_collate)
+    monkeypatch.setitem(evaluation.STAGES, "final", oracle)
+    perfect = evaluation.evaluate_split(detector, "val", tmp_path / "oracle")["final"]
+    # the oracle: the label files themselves as result files, with the same scores in the same order.
+    # (With a handful of objects the official metric's recall sampling gives a perfect detector far
+    # less than 100 -- measured: Car 3D R40 moderate 2.5 on 3 real KITTI cars -- so 100 is no target.)
+    labels_as_results = tmp_path / "labels_as_results"
+    labels_as_results.mkdir()
+    k = 0
+    for frame_id in ("000002", "000003"):
+        lines = [x for x in (tiny_data / "training" / "label_2" / f"{frame_id}.txt").read_text().splitlines()
+                 if x.split(" ")[0] in detector.class_names]
+        scored = []
+        for line in lines:
+            scored.append(f"{line} {0.99 - 0.01 * k:.6f}")
+            k += 1
+        (labels_as_results / f"{frame_id}.txt").write_text("".join(x + "\n" for x in scored))
+    assert k == len(issued) > 0
+    want = _rescored(tiny_data, labels_as_results)
+    for cls in ("Car", "Pedestrian", "Cyclist"):
+        for metric in ("bev", "3d"):
+            for level in ("easy", "moderate", "hard"):
+                got = perfect[cls][metric]["R40"][level]
+                assert got == pytest.approx(want[cls][metric]["R40"][level], abs=1e-4), (cls, metric, level)
+    assert perfect["Car"]["3d"]["R40"]["moderate"] > untrained["Car"]["3d"]["R40"]["moderate"]
 
 
 @pytest.mark.slow
@@ -237,8 +314,8 @@ def test_every_architecture_trains_evaluates_and_predicts_through_the_cli(name, 
     assert main(["eval", "--checkpoint", str(run / "last.pt"), "--out", str(tmp_path / "ev"),
                  "--save-json", str(metrics)]) == 0
     res = json.loads(metrics.read_text())
-    assert 0.0 <= res["Car"]["3d"]["R40"]["moderate"] <= 100.0
     assert sorted(p.name for p in (tmp_path / "ev" / "final").iterdir()) == ["000002.txt", "000003.txt"]
+    assert res == _rescored(tiny_data, tmp_path / "ev" / "final")
 
     bin_path = tiny_data / "training" / "velodyne" / "000002.bin"
     out = tmp_path / "pred"
