@@ -61,9 +61,11 @@ def test_grid_configs_load_and_differ_only_on_their_axis(experiment, dataset):
         assert cfg.train.seed == 4 and cfg.train.epochs == 3 and cfg.data.root == "/somewhere"
         flat[key] = _flat(to_dict(cfg))
     keys = list(flat)
-    # rpn-swap: each detector keeps its own recipe's optimiser and batch (on KITTI the papers' differ);
-    # data, epochs and seed are the same for every row
-    axes = (*exp.axes, "optim", "train.batch_size") if experiment == "rpn-swap" else exp.axes
+    # rpn-swap: each detector keeps its own recipe's optimiser, batch and GT-sampling mode (on KITTI the
+    # official configs differ: swh_kitti.yaml samples on top of the scene, kitti_dataset.yaml tops up);
+    # everything else in data, the epochs and the seed are the same for every row
+    rpn_swap_axes = ("optim", "train.batch_size", "data.augment.gt_sampling", "data.augment.gt_limit_whole_scene")
+    axes = (*exp.axes, *rpn_swap_axes) if experiment == "rpn-swap" else exp.axes
     for i, a in enumerate(keys):
         for b in keys[i + 1:]:
             differ = {k for k in set(flat[a]) | set(flat[b]) if flat[a].get(k) != flat[b].get(k)}

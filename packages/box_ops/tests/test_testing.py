@@ -579,10 +579,14 @@ def readme_example() -> str:
     return code[: code.index("```")]
 
 
-def test_readme_example_runs_and_is_short():
+def test_readme_example_runs_and_is_short(tmp_path):
+    # run as a user would, from a file of its own (hypothesis reads the test's source by file name)
     code = readme_example()
     assert len(code.strip().splitlines()) <= 15
-    exec(compile(code, "README.md", "exec"), {"__name__": "readme"})
+    script = tmp_path / "test_my_port.py"
+    script.write_text(code)
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
 
 
 def test_readme_lists_the_conventions():

@@ -261,7 +261,7 @@ def test_nan_points_and_an_empty_scan_warn_with_the_file_name(kitti_samples, tmp
 def test_unknown_classes_are_counted_and_reported_once(kitti_samples, tmp_path):
     """Before: a label of an unknown type (a typo, another dataset's class) vanished silently."""
     root = _copy_frame(kitti_samples, tmp_path)
-    shutil.copy(kitti_samples / "training/velodyne/000003.bin", root / "training/velodyne/000010.bin")
+    shutil.copy(kitti_samples / "training/velodyne_reduced/000003.bin", root / "training/velodyne/000010.bin")
     shutil.copy(kitti_samples / "training/calib/000003.txt", root / "training/calib/000010.txt")
     label = root / "training/label_2/000003.txt"
     car = label.read_text().splitlines()[0]
