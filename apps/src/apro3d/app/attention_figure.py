@@ -1,12 +1,16 @@
 """``apro3d visualize attention``: the paper's Fig. 4 — pooled points of a few ROIs, seen from
 above in each ROI's canonical frame, coloured by the vector-attention weight of chosen channels.
 
-The weights are read with forward hooks on the refiner's attention modules (the softmax over
-points, per channel, of γ's output), so the model code carries no visualisation switches.
+The weights are read by wrapping, for one ``encode`` call, each vector-attention module's
+``forward_rows`` with a recorder that recomputes γ's logits from the module's own layers (eval mode)
+and takes the per-channel softmax over points; the model code carries no visualisation switches.
+The pooled points are handed over in the dense layout (``cyclic=False``), which the encoder computes
+exactly as the distinct-point layout it uses otherwise, so every pooled slot gets its weight.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -29,24 +33,34 @@ def attention_weights(refiner, pooled, roi_sizes, roi_labels) -> list[dict]:
         raise ValueError("checkpoint: the refiner uses multi-head attention; the figure shows vector "
                          "attention's per-channel weights")
     calls: list[dict] = []
-    shapes: dict[int, tuple[int, int]] = {}
-    handles = []
+
+    def recorder(mod, idx):
+        original = mod.forward_rows
+
+        def forward_rows(roi, rows, zeta):
+            if rows.weight is not None:
+                raise ValueError("attention_weights: expected the dense point layout (pooled with cyclic=False)")
+            feats = rows.features if rows.projection is None else rows.features @ rows.projection.T
+            rel = mod.query(roi).index_select(0, rows.roi) - feats @ mod.key.weight.T
+            if zeta is not None:
+                rel = rel + zeta
+            # each ROI's rows in their order (for the all-at-once scheme: source after source)
+            order = torch.argsort(rows.roi, stable=True)
+            logits = mod.weight_mlp(rel).index_select(0, order).reshape(rows.num_rois, -1, rel.shape[1])
+            calls.append({"module": idx, "weights": torch.softmax(logits, dim=1)})
+            return original(roi, rows, zeta)
+
+        return forward_rows
+
     for idx, mod in enumerate(modules):
-        def pre(module, args, idx=idx):
-            shapes[idx] = tuple(args[1].shape[:2])
-
-        def post(module, args, output, idx=idx):
-            r, m = shapes[idx]
-            calls.append({"module": idx, "weights": torch.softmax(output.reshape(r, m, -1), dim=1)})
-
-        handles.append(mod.register_forward_pre_hook(pre))
-        handles.append(mod.weight_mlp.register_forward_hook(post))
+        mod.forward_rows = recorder(mod, idx)  # instance attribute: shadows the method for this call
+    dense = {name: dataclasses.replace(p, cyclic=False) for name, p in pooled.items()}
     try:
         with torch.no_grad():
-            refiner.encode(pooled, roi_sizes, roi_labels)
+            refiner.encode(dense, roi_sizes, roi_labels)
     finally:
-        for h in handles:
-            h.remove()
+        for mod in modules:
+            del mod.forward_rows
     names = [s.name for s in refiner.config.sources]
     for i, call in enumerate(calls):
         call["source"] = names[i % len(names)] if refiner.config.scheme == "sequential" else "all"
