@@ -76,3 +76,27 @@ def test_progress_line_covers_the_schedule_with_an_eta(tmp_path, capsys):
         assert (int(m.group(2)), int(m.group(3))) == (k, total)
         assert m.group(1).count("#") == int(24 * k / total)  # the bar is the whole schedule, not an epoch
     assert lines[-1].rstrip().endswith("ETA 0:00")
+
+
+def test_sigterm_during_training_ends_the_demo_with_143_before_evaluation(tmp_path, monkeypatch):
+    """Before: the trainer checkpointed on SIGTERM and the demo went on to evaluate and draw."""
+    import apro3d.app.demo as demo
+    from apro3d.app.cli import main
+    from apro3d.app.trainer import TERMINATED_EXIT_CODE
+
+    class StoppedTrainer:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def fit(self):
+            return {"terminated": True, "global_step": 7, "seconds": 1.0}
+
+    after_training = []
+    monkeypatch.setattr(demo, "ensure_synthetic", lambda data: None)
+    monkeypatch.setattr(demo, "TrainingFrames", lambda cfg: list(range(8)))
+    monkeypatch.setattr(demo, "_seconds_per_step", lambda cfg, dataset: 0.1)
+    monkeypatch.setattr(demo, "build_model", lambda model: torch.nn.Linear(1, 1))
+    monkeypatch.setattr(demo, "Trainer", StoppedTrainer)
+    monkeypatch.setattr(demo, "recalibrate_demo_batchnorm", lambda *a, **k: after_training.append(a))
+    assert main(["demo", "--out", str(tmp_path), "--steps", "10"]) == TERMINATED_EXIT_CODE == 143
+    assert after_training == []

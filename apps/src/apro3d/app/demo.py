@@ -158,6 +158,11 @@ def run_demo(out: Path, steps: int | None = None, *, minutes: float | None = Non
                       extra_state={"config": to_dict(cfg)})
     cpu = time.process_time()
     summary = trainer.fit()
+    if summary.get("terminated"):
+        # a job stopped by SIGTERM ends there (exit 143 through the CLI), not in the evaluation
+        from .trainer import TrainingTerminated
+
+        raise TrainingTerminated(f"the demo's training after step {summary['global_step']}")
     train_s, train_cpu = summary["seconds"], time.process_time() - cpu
     print(f"      {summary['global_step']} steps in {train_s / 60:.1f} min")
     n_bn = recalibrate_demo_batchnorm(trainer.module, dataset, cfg, bn_batches)
