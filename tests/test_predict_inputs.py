@@ -21,7 +21,7 @@ NUSC_PCR = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 
 @pytest.fixture(scope="module")
 def kitti_scan(kitti_samples) -> np.ndarray:
-    return np.fromfile(kitti_samples / "training" / "velodyne" / "000000.bin", dtype="<f4").reshape(-1, 4)
+    return np.fromfile(kitti_samples / "training" / "velodyne" / "000008.bin", dtype="<f4").reshape(-1, 4)
 
 
 @pytest.fixture(scope="module")
