@@ -14,7 +14,7 @@
 #   --until venv stop after `make venv` (with --tests PATHS: then run pytest on those paths only)
 #
 # Needs root and debootstrap (apt-get install debootstrap). The clone is fresh each run (the root's
-# /work/apro3d is replaced), so each run downloads torch and spconv again (about 3 GB, minutes).
+# /srv/apro3d is replaced), so each run downloads torch and spconv again (about 3 GB, minutes).
 # Locally added CA certificates (/usr/local/share/ca-certificates) are copied in, so a TLS proxy that
 # the host trusts is trusted inside too. Nothing outside the root is visible inside it.
 set -euo pipefail
@@ -90,23 +90,23 @@ inside() { chroot "$ROOT" /usr/bin/env -i HOME=/root PATH=/usr/local/bin:/usr/bi
 
 say "packages inside: $(inside 'update-ca-certificates >/dev/null 2>&1; . /etc/os-release; echo "$PRETTY_NAME,"; python3 --version')"
 
-say "cloning $REPO into $ROOT/work/apro3d"
-rm -rf "$ROOT/work/apro3d"
-mkdir -p "$ROOT/work"
+say "cloning $REPO into $ROOT/srv/apro3d"
+rm -rf "$ROOT/srv/apro3d"
+mkdir -p "$ROOT/srv"
 if [ -d "$REPO" ]; then
-  git clone -q "$REPO" "$ROOT/work/apro3d"
+  git clone -q "$REPO" "$ROOT/srv/apro3d"
 else
-  inside "git clone -q '$REPO' /work/apro3d"
+  inside "git clone -q '$REPO' /srv/apro3d"
 fi
-say "at commit $(git -C "$ROOT/work/apro3d" log --oneline -1)"
-inside 'test ! -e /work/shared' || { say "a /work/shared exists inside the root: remove it"; exit 1; }
+say "at commit $(git -C "$ROOT/srv/apro3d" log --oneline -1)"
+inside 'test ! -e /srv/shared' || { say "a /srv/shared exists inside the root: remove it"; exit 1; }
 
-run_step() {  # name, command inside /work/apro3d
+run_step() {  # name, command inside /srv/apro3d
   local t rc
   t=$(date +%s)
   say "$1: $2"
   set +e
-  inside "cd /work/apro3d && $2" >>"$LOG" 2>&1
+  inside "cd /srv/apro3d && $2" >>"$LOG" 2>&1
   rc=$?
   set -e
   say "$1: exit $rc after $(elapsed "$t")"
