@@ -30,15 +30,8 @@ STAGES = ("sampling", "SA 1 (4096)", "SA 2 (1024)", "SA 3 (256)", "SA 4 (64)", "
           "NMS", "RoI pooling", "refinement head", "total (sum)")
 
 
-DATA = REPO / "tests" / "data"  # the repository's test data (tests/data/README.md)
-
-
-def _data_dir(value: str) -> Path:
-    """--data: a folder laid out like tests/data (kitti_samples/training/...)."""
-    path = Path(value)
-    if not (path / "kitti_samples" / "training").is_dir():
-        raise argparse.ArgumentTypeError(f"expected a folder with kitti_samples/training (like tests/data), got {path}")
-    return path
+from _data import DATA  # noqa: E402  (benchmarks/ is on sys.path)
+from _data import data_dir as _data_dir  # noqa: E402
 
 
 def _model():

@@ -27,15 +27,8 @@ from apro3d.box_ops import camera_to_lidar, points_in_boxes, points_in_boxes_mas
 REPO = Path(__file__).resolve().parents[1]
 
 
-DATA = REPO / "tests" / "data"  # the repository's test data (tests/data/README.md)
-
-
-def _data_dir(value: str) -> Path:
-    """--data: a folder laid out like tests/data (kitti_samples/training/...)."""
-    path = Path(value)
-    if not (path / "kitti_samples" / "training").is_dir():
-        raise argparse.ArgumentTypeError(f"expected a folder with kitti_samples/training (like tests/data), got {path}")
-    return path
+from _data import DATA  # noqa: E402  (benchmarks/ is on sys.path)
+from _data import data_dir as _data_dir  # noqa: E402
 
 
 def load_frame(root: Path, frame: str) -> tuple[np.ndarray, np.ndarray]:

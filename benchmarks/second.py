@@ -30,15 +30,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-DATA = REPO / "tests" / "data"  # the repository's test data (tests/data/README.md)
-
-
-def _data_dir(value: str) -> Path:
-    """--data: a folder laid out like tests/data (kitti_samples/training/...)."""
-    path = Path(value)
-    if not (path / "kitti_samples" / "training").is_dir():
-        raise argparse.ArgumentTypeError(f"expected a folder with kitti_samples/training (like tests/data), got {path}")
-    return path
+from _data import DATA  # noqa: E402  (benchmarks/ is on sys.path)
+from _data import data_dir as _data_dir  # noqa: E402
 
 
 def _load_points(name: str, data: Path):
