@@ -299,6 +299,16 @@ def _calibrate_schedule(cfg, log: Callable[[str], None]):
     return dataclasses.replace(cfg, train=train)
 
 
+def _span_steps(cfg):
+    """A budget in steps (``train.max_steps``): enough epochs for the whole schedule to run (the trainer
+    stops at whichever of epochs and steps comes first)."""
+    from .experiment import TrainingFrames
+
+    steps_per_epoch = max(1, len(TrainingFrames(cfg)) // cfg.train.batch_size)
+    epochs = max(cfg.train.epochs, -(-cfg.train.max_steps // steps_per_epoch))
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, epochs=epochs))
+
+
 def _stages(cfg) -> tuple[str, ...]:
     from .architectures import get_architecture
 
@@ -365,6 +375,8 @@ def _prepare(plan: RunPlan, config: Path, *, root: str | None, budget: Sequence[
     ensure_synthetic(cfg.data, log=log)
     if cfg.train.max_minutes is not None and cfg.train.max_steps is None:
         cfg = _calibrate_schedule(cfg, log)
+    elif cfg.train.max_steps is not None:
+        cfg = _span_steps(cfg)
     save_yaml(cfg, saved)
     return cfg
 

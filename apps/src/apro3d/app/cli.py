@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -165,6 +166,29 @@ def cmd_ablate(args) -> int:
     return 0
 
 
+def cmd_curves(args) -> int:
+    from .learning_curves import format_curves_markdown, run_curves
+
+    configs: dict[str, Path] = {}
+    for value in args.configs:
+        path = Path(value)
+        if path.stem in configs:
+            raise UserError(f"configs: two configs share the name {path.stem!r} ({configs[path.stem]}, {path}); "
+                            "a curve is named by its file's stem")
+        configs[path.stem] = path
+    command = "apro3d curves " + " ".join(shlex.quote(a) for a in (args.argv or []))
+    out = Path(args.out)
+    report = run_curves(configs, args.steps, seeds=args.seeds, out=out, resume=args.resume, root=args.root,
+                        overrides=args.set, bn_batches=args.bn_batches, command=command)
+    print(format_curves_markdown(report))
+    print(f"report: {out / 'curves.md'}, {out / 'curves.json'}, {out / 'curves.png'}; runs under {out}")
+    failed = sum(r["status"] == "failed" for c in report["curves"] for r in c["runs"])
+    if failed:
+        print(f"apro3d: {failed} run(s) failed; see error.json in their folders", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -211,6 +235,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bn-batches", type=int, default=16,
                    help="training batches to re-estimate BatchNorm statistics on before evaluation (0: off)")
     p.set_defaults(func=cmd_ablate)
+
+    p = sub.add_parser("curves", help="learning curves: AP against the training budget, a whole schedule per point",
+                       description="Train every config for each budget of --steps (a whole one-cycle schedule of "
+                       "that many steps, from scratch) and seed, score each on val; write OUT/curves.{md,json,png}.")
+    p.add_argument("configs", nargs="+", help="config files (a curve is named by the file's stem)")
+    p.add_argument("--steps", type=int, nargs="+", required=True, help="the budgets, in optimiser steps")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="train.seed of the runs (default: 0 1)")
+    p.add_argument("--out", default="out/curves", help="output folder (default: out/curves)")
+    p.add_argument("--resume", action="store_true", help="skip finished runs, continue interrupted ones, "
+                   "retry failed ones")
+    p.add_argument("--root", help="dataset folder (sets data.root of every run)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key in every run")
+    p.add_argument("--bn-batches", type=int, default=24,
+                   help="training batches to re-estimate BatchNorm statistics on before scoring (0: off)")
+    p.set_defaults(func=cmd_curves)
 
     p = sub.add_parser("train", help="train a config (works under torchrun for several GPUs/nodes)")
     p.add_argument("config")
@@ -270,7 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv[1:]  # after the command's name: what `curves` records in its report
     from .checkpoint import CheckpointError
     from .config import ConfigError
     from .trainer import TERMINATED_EXIT_CODE, TrainingTerminated
