@@ -9,6 +9,8 @@ documents.
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -210,7 +212,29 @@ def ensure_synthetic(cfg: DataConfig, *, log=print) -> Path:
     syn = cfg.synthetic or SyntheticDataConfig()
     log(f"generating the synthetic dataset ({syn.frames} frames, {syn.val_frames} for val, seed {syn.seed}) "
         f"in {root} ...")
-    generate_dataset(root, syn.frames, seed=syn.seed, val_frames=syn.val_frames)
+    if root.is_dir() and any(root.iterdir()):  # a folder of the user's: write into it as asked
+        generate_dataset(root, syn.frames, seed=syn.seed, val_frames=syn.val_frames)
+        return root
+    # Generated beside the target and renamed into place when complete, so that a reader (another run
+    # started on the same folder, or this one after a kill) never takes half a dataset for a whole one.
+    root.parent.mkdir(parents=True, exist_ok=True)
+    partial = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(partial, 0o777 & ~umask)  # mkdtemp's 0700 would otherwise become the dataset's mode
+    try:
+        generate_dataset(partial, syn.frames, seed=syn.seed, val_frames=syn.val_frames)
+        if root.is_dir() and not any(root.iterdir()):
+            root.rmdir()
+        try:
+            os.rename(partial, root)
+        except OSError:
+            if not (root / "training").is_dir():
+                raise
+            log(f"{root} was completed by another process meanwhile; using it")
+    finally:
+        if partial.exists():
+            shutil.rmtree(partial, ignore_errors=True)
     return root
 
 
