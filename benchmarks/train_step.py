@@ -6,8 +6,14 @@ same fixed batches: 2 x 2 frames of the synthetic world (``generate_frame(seed 0
 points and boxes cropped to the config's point-cloud range, no augmentation), the two batches
 alternating. The models are stepped in turn inside one process (so that a busy machine slows them
 alike); after one warm-up step each, the median of ``--repeats`` steps is printed per thread count,
-with the ratio of each two-stage model to its RPN alone (apro3d / second, parta2_rfe / parta2,
-pointrcnn_rfe / pointrcnn).
+wall clock and process CPU time (on a machine busier than its cores, wall time grows with the load
+while CPU time stays close to the work done), with the ratio of each two-stage model to its RPN alone
+(apro3d / second, parta2_rfe / parta2, pointrcnn_rfe / pointrcnn).
+
+``--threads N`` sets torch's and numba's thread counts both: numba's OpenMP threading layer shares
+libgomp with torch, and a parallel numba kernel launched with numba's count (all cores unless
+NUMBA_NUM_THREADS says otherwise) would leave torch on that count too. The count torch really used
+is checked after the steps.
 
     python benchmarks/train_step.py [--repeats 5] [--threads 1 2] [--configs second apro3d]
 """
@@ -21,6 +27,7 @@ import time
 import warnings
 from pathlib import Path
 
+import numba
 import numpy as np
 import torch
 
@@ -79,9 +86,10 @@ class Stepper:
         self.clip = cfg.optim.grad_norm_clip
         self.cfg = cfg
 
-    def step(self, batch) -> float:
+    def step(self, batch) -> tuple[float, float]:
+        """(wall seconds, process CPU seconds) of one step."""
         points, gt = batch
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = self.model(points, gt.boxes.shape[0], gt)
         total = sum(out.losses.values())
         self.optimizer.zero_grad(set_to_none=True)
@@ -89,7 +97,7 @@ class Stepper:
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.clip)
         self.optimizer.step()
         self.scheduler.step()
-        return time.perf_counter() - t
+        return time.perf_counter() - t, time.process_time() - c
 
 
 def main():
@@ -109,20 +117,24 @@ def main():
         s.batches = data[key]
     print(f"torch {torch.__version__}, batch 2, median of {args.repeats} steps after 1 warm-up, "
           f"models alternated; load average {os.getloadavg()[0]:.1f}\n")
-    print("| config | threads | step (ms) | vs RPN alone |")
-    print("|---|---:|---:|---:|")
+    print("| config | threads | step (ms) | CPU (ms) | vs RPN alone |")
+    print("|---|---:|---:|---:|---:|")
     for threads in args.threads:
         torch.set_num_threads(threads)
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
         times = {s.name: [] for s in steppers}
         for i in range(args.repeats + 1):
             for s in steppers:
                 dt = s.step(s.batches[i % len(s.batches)])
                 if i:
                     times[s.name].append(dt)
-        med = {n: statistics.median(t) * 1e3 for n, t in times.items()}
+        if torch.get_num_threads() != threads:
+            raise RuntimeError(f"torch ran on {torch.get_num_threads()} threads, not the {threads} asked for")
+        med = {n: statistics.median(w for w, _ in t) * 1e3 for n, t in times.items()}
+        cpu = {n: statistics.median(c for _, c in t) * 1e3 for n, t in times.items()}
         for n in names:
             ratio = f"{med[n] / med[BASE[n]]:.2f}x" if BASE.get(n) in med else ""
-            print(f"| {n} | {threads} | {med[n]:.0f} | {ratio} |", flush=True)
+            print(f"| {n} | {threads} | {med[n]:.0f} | {cpu[n]:.0f} | {ratio} |", flush=True)
 
 
 if __name__ == "__main__":

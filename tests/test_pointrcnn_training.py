@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import numba
 import numpy as np
 import pytest
 import torch
@@ -38,10 +39,14 @@ STEPS = 350
 
 @pytest.fixture(autouse=True)
 def _one_torch_thread():
-    before = torch.get_num_threads()
+    # numba's too: a parallel box_ops kernel sets the shared OpenMP thread count to numba's (all
+    # cores unless NUMBA_NUM_THREADS says otherwise), which torch then uses as well
+    before = torch.get_num_threads(), numba.get_num_threads()
     torch.set_num_threads(1)
+    numba.set_num_threads(1)
     yield
-    torch.set_num_threads(before)
+    torch.set_num_threads(before[0])
+    numba.set_num_threads(before[1])
 
 
 def _frames():

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import numba
 import numpy as np
 import pytest
 import torch
@@ -72,10 +73,14 @@ def _recalibrate_batch_norm(model, points, batch_size):
 @pytest.fixture
 def one_torch_thread():
     # on the shared 2-core CI machine two intra-op threads are slower than one (contention)
-    before = torch.get_num_threads()
+    # numba's too: a parallel box_ops kernel sets the shared OpenMP thread count to numba's (all
+    # cores unless NUMBA_NUM_THREADS says otherwise), which torch then uses as well
+    before = torch.get_num_threads(), numba.get_num_threads()
     torch.set_num_threads(1)
+    numba.set_num_threads(1)
     yield
-    torch.set_num_threads(before)
+    torch.set_num_threads(before[0])
+    numba.set_num_threads(before[1])
 
 
 @pytest.mark.slow

@@ -13,8 +13,10 @@
 #   --log FILE   log file (default ./fresh_machine.log)
 #   --until venv stop after `make venv` (with --tests PATHS: then run pytest on those paths only)
 #
-# Needs root and debootstrap (apt-get install debootstrap). The clone is fresh each run (the root's
-# /srv/apro3d is replaced), so each run downloads torch and spconv again (about 3 GB, minutes).
+# OMP_NUM_THREADS, MKL_NUM_THREADS and NUMBA_NUM_THREADS, where set, are passed inside (nothing else
+# of the caller's environment is). Needs root and debootstrap (apt-get install debootstrap). The
+# clone is fresh each run (the root's /srv/apro3d is replaced), so each run downloads torch and
+# spconv again (about 3 GB, minutes).
 # Locally added CA certificates (/usr/local/share/ca-certificates) are copied in, so a TLS proxy that
 # the host trusts is trusted inside too. Nothing outside the root is visible inside it.
 set -euo pipefail
@@ -84,9 +86,15 @@ for m in proc sys dev; do
   MOUNTED+=("$ROOT/$m")
 done
 
-# a clean environment inside: nothing of the host's pip configuration or paths
+# a clean environment inside: nothing of the host's pip configuration or paths. The thread counts
+# pass through where they are set (an empty OMP_NUM_THREADS is an error to libgomp, printed by every
+# process), e.g. OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 on a machine busier than its cores
+THREAD_ENV=()
+for v in OMP_NUM_THREADS MKL_NUM_THREADS NUMBA_NUM_THREADS; do
+  [ -n "${!v:-}" ] && THREAD_ENV+=("$v=${!v}")
+done
 inside() { chroot "$ROOT" /usr/bin/env -i HOME=/root PATH=/usr/local/bin:/usr/bin:/bin LANG=C.UTF-8 \
-  OMP_NUM_THREADS="${OMP_NUM_THREADS:-}" /bin/bash -c "$1"; }
+  "${THREAD_ENV[@]}" /bin/bash -c "$1"; }
 
 say "packages inside: $(inside 'update-ca-certificates >/dev/null 2>&1; . /etc/os-release; echo "$PRETTY_NAME,"; python3 --version')"
 

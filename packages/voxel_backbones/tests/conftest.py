@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 
+import numba
 import pytest
 import torch
 
@@ -42,10 +43,14 @@ def random_points(n_per_frame: int, batch_size: int, rng: torch.Generator, point
 def _one_torch_thread():
     # these tests run tiny tensors: on a shared 2-core machine, intra-op threads only add contention
     # (an 8 x 8 conv is ~15x slower with 2 threads under load); restored so other packages are unaffected
-    before = torch.get_num_threads()
+    # numba's too: a parallel box_ops kernel sets the shared OpenMP thread count to numba's (all
+    # cores unless NUMBA_NUM_THREADS says otherwise), which torch then uses as well
+    before = torch.get_num_threads(), numba.get_num_threads()
     torch.set_num_threads(1)
+    numba.set_num_threads(1)
     yield
-    torch.set_num_threads(before)
+    torch.set_num_threads(before[0])
+    numba.set_num_threads(before[1])
 
 
 @pytest.fixture(autouse=True)
