@@ -72,3 +72,15 @@ def kitti_root() -> Path:
     if not (path / "training" / "velodyne").is_dir():
         pytest.fail(f"APRO3D_KITTI_ROOT: expected a KITTI root with training/velodyne, got {path}")
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory) -> Path:
+    """A 4-frame synthetic world (2 train, 2 val, seed 5, a coarse 0.4 degree scan), generated once per
+    session for every test that trains or evaluates end to end. Read-only by convention: a test that
+    must change a dataset makes its own."""
+    from apro3d.datasets3d.synthetic import LidarConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("tiny_world") / "synthetic"
+    generate_dataset(root, frames=4, seed=5, val_frames=2, lidar_config=LidarConfig.hdl64e(azimuth_step_deg=0.4))
+    return root

@@ -25,15 +25,6 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = ["train.batch_size=1", "train.progress=false", "optim.lr=0.0001"]
 
 
-@pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory) -> Path:
-    from apro3d.datasets3d.synthetic import LidarConfig, generate_dataset
-
-    root = tmp_path_factory.mktemp("ablation") / "synthetic"
-    generate_dataset(root, frames=4, seed=5, val_frames=2, lidar_config=LidarConfig.hdl64e(azimuth_step_deg=0.4))
-    return root
-
-
 def _log_steps(run: Path) -> list[int]:
     return [json.loads(line)["step"] for line in (run / "train_log.jsonl").read_text().splitlines()]
 

@@ -17,15 +17,6 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "synthetic" / "apro3d.yaml"
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    from apro3d.datasets3d.synthetic import LidarConfig, generate_dataset
-
-    root = tmp_path_factory.mktemp("tiny") / "synthetic"
-    generate_dataset(root, frames=4, seed=5, val_frames=2, lidar_config=LidarConfig.hdl64e(azimuth_step_deg=0.4))
-    return root
-
-
 def _overrides(root: Path, refiner: bool = True) -> list[str]:
     sets = [f"data.root={root}", "train.epochs=1", "train.batch_size=1", "train.progress=false"]
     if refiner:
@@ -34,9 +25,9 @@ def _overrides(root: Path, refiner: bool = True) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def trained(tiny_data, tmp_path_factory) -> Path:
+def trained(tiny_world, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("run")
-    assert main(["train", str(CONFIG), "--out", str(out), *_overrides(tiny_data)]) == 0
+    assert main(["train", str(CONFIG), "--out", str(out), *_overrides(tiny_world)]) == 0
     return out
 
 
@@ -50,19 +41,19 @@ def test_train_writes_checkpoint_log_and_resolved_config(trained):
 
 
 @pytest.mark.slow
-def test_resume_continues_where_it_stopped(trained, tiny_data):
+def test_resume_continues_where_it_stopped(trained, tiny_world):
     # the schedule is finished (1 epoch): resume with 2 epochs is a different schedule -> refused
-    code = main(["train", str(CONFIG), "--out", str(trained), "--resume", *_overrides(tiny_data),
+    code = main(["train", str(CONFIG), "--out", str(trained), "--resume", *_overrides(tiny_world),
                  "--set", "train.epochs=2"])
     assert code == 2
     # same config: nothing left to do, the step count stays
-    assert main(["train", str(CONFIG), "--out", str(trained), "--resume", *_overrides(tiny_data)]) == 0
+    assert main(["train", str(CONFIG), "--out", str(trained), "--resume", *_overrides(tiny_world)]) == 0
     log = (trained / "train_log.jsonl").read_text().splitlines()
     assert len(log) == 2
 
 
 @pytest.mark.slow
-def test_eval_and_predict_with_render(trained, tiny_data, tmp_path, capsys):
+def test_eval_and_predict_with_render(trained, tiny_world, tmp_path, capsys):
     metrics = tmp_path / "m.json"
     assert main(["eval", "--checkpoint", str(trained / "last.pt"), "--out", str(tmp_path / "ev"),
                  "--save-json", str(metrics)]) == 0
@@ -70,10 +61,10 @@ def test_eval_and_predict_with_render(trained, tiny_data, tmp_path, capsys):
     assert set(res) == {"Car", "Pedestrian", "Cyclist"}
     assert sorted(p.name for p in (tmp_path / "ev" / "final").iterdir()) == ["000002.txt", "000003.txt"]
     # the saved metrics are the official metric of the result files eval wrote (not of something else)
-    assert res == _rescored(tiny_data, tmp_path / "ev" / "final")
+    assert res == _rescored(tiny_world, tmp_path / "ev" / "final")
 
-    bin_path = tiny_data / "training" / "velodyne" / "000002.bin"
-    calib = tiny_data / "training" / "calib" / "000002.txt"
+    bin_path = tiny_world / "training" / "velodyne" / "000002.bin"
+    calib = tiny_world / "training" / "calib" / "000002.txt"
     out = tmp_path / "pred"
     assert main(["predict", "--checkpoint", str(trained / "last.pt"), str(bin_path), "--calib", str(calib),
                  "--out", str(out), "--render"]) == 0
@@ -102,7 +93,7 @@ def _rescored(root: Path, result_dir: Path) -> dict:
 
 
 @pytest.mark.slow
-def test_eval_of_a_perfect_detector_scores_100(tiny_data, tmp_path, monkeypatch):
+def test_eval_of_a_perfect_detector_scores_100(tiny_world, tmp_path, monkeypatch):
     """The whole eval path (frames -> detections -> KITTI result files in the camera frame -> the
     official metric) with the model replaced by an oracle that returns each val frame's labelled
     objects scores exactly what the label files themselves score as results; a wrong frame conversion,
@@ -111,7 +102,7 @@ def test_eval_of_a_perfect_detector_scores_100(tiny_data, tmp_path, monkeypatch)
     from apro3d.app.detector import Detector, FrameDetections
     from apro3d.app.experiment import load_config
 
-    detector = Detector.from_config(load_config(CONFIG, [f"data.root={tiny_data}"]))
+    detector = Detector.from_config(load_config(CONFIG, [f"data.root={tiny_world}"]))
     untrained = evaluation.evaluate_split(detector, "val", tmp_path / "untrained")["final"]
     opened, batches = {}, []
     real_open, real_collate = evaluation.open_split, evaluation.collate_frames
@@ -150,7 +141,7 @@ def test_eval_of_a_perfect_detector_scores_100(tiny_data, tmp_path, monkeypatch)
     labels_as_results.mkdir()
     k = 0
     for frame_id in ("000002", "000003"):
-        lines = [x for x in (tiny_data / "training" / "label_2" / f"{frame_id}.txt").read_text().splitlines()
+        lines = [x for x in (tiny_world / "training" / "label_2" / f"{frame_id}.txt").read_text().splitlines()
                  if x.split(" ")[0] in detector.class_names]
         scored = []
         for line in lines:
@@ -158,7 +149,7 @@ def test_eval_of_a_perfect_detector_scores_100(tiny_data, tmp_path, monkeypatch)
             k += 1
         (labels_as_results / f"{frame_id}.txt").write_text("".join(x + "\n" for x in scored))
     assert k == len(issued) > 0
-    want = _rescored(tiny_data, labels_as_results)
+    want = _rescored(tiny_world, labels_as_results)
     for cls in ("Car", "Pedestrian", "Cyclist"):
         for metric in ("bev", "3d"):
             for level in ("easy", "moderate", "hard"):
@@ -168,11 +159,11 @@ def test_eval_of_a_perfect_detector_scores_100(tiny_data, tmp_path, monkeypatch)
 
 
 @pytest.mark.slow
-def test_python_api_round_trip(trained, tiny_data, tmp_path):
+def test_python_api_round_trip(trained, tiny_world, tmp_path):
     from apro3d.app.checkpoint import save_checkpoint
     from apro3d.app.detector import Detector
 
-    points = np.fromfile(tiny_data / "training" / "velodyne" / "000002.bin", dtype=np.float32).reshape(-1, 4)
+    points = np.fromfile(tiny_world / "training" / "velodyne" / "000002.bin", dtype=np.float32).reshape(-1, 4)
     det = Detector.from_checkpoint(trained / "last.pt")
     first = det.predict(points)
     save_checkpoint(tmp_path / "again.pt", det.state())
@@ -294,7 +285,7 @@ def test_visualize_attention(trained, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["second", "parta2", "parta2_rfe", "pointrcnn", "pointrcnn_rfe"])
-def test_every_architecture_trains_evaluates_and_predicts_through_the_cli(name, tiny_data, tmp_path):
+def test_every_architecture_trains_evaluates_and_predicts_through_the_cli(name, tiny_world, tmp_path):
     """The shipped synthetic config of each other architecture through ``train`` (2 steps), ``eval``
     (KITTI files + metric for the 2 val frames) and ``predict``; the checkpoint names its
     architecture and a detector rebuilt from it predicts what the CLI wrote."""
@@ -304,7 +295,7 @@ def test_every_architecture_trains_evaluates_and_predicts_through_the_cli(name, 
 
     config = ROOT / "configs" / "synthetic" / f"{name}.yaml"
     run = tmp_path / "run"
-    assert main(["train", str(config), "--out", str(run), *_overrides(tiny_data, refiner=name != "second")]) == 0
+    assert main(["train", str(config), "--out", str(run), *_overrides(tiny_world, refiner=name != "second")]) == 0
     log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2] and all(np.isfinite(r["loss"]) for r in log)
     assert f"architecture: {name}\n" in (run / "config.yaml").read_text()
@@ -315,9 +306,9 @@ def test_every_architecture_trains_evaluates_and_predicts_through_the_cli(name, 
                  "--save-json", str(metrics)]) == 0
     res = json.loads(metrics.read_text())
     assert sorted(p.name for p in (tmp_path / "ev" / "final").iterdir()) == ["000002.txt", "000003.txt"]
-    assert res == _rescored(tiny_data, tmp_path / "ev" / "final")
+    assert res == _rescored(tiny_world, tmp_path / "ev" / "final")
 
-    bin_path = tiny_data / "training" / "velodyne" / "000002.bin"
+    bin_path = tiny_world / "training" / "velodyne" / "000002.bin"
     out = tmp_path / "pred"
     assert main(["predict", "--checkpoint", str(run / "last.pt"), str(bin_path), "--out", str(out)]) == 0
     written = json.loads((out / "000002.json").read_text())["detections"]

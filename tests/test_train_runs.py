@@ -22,15 +22,6 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "synthetic" / "apro3d.yaml"
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    from apro3d.datasets3d.synthetic import LidarConfig, generate_dataset
-
-    root = tmp_path_factory.mktemp("tiny") / "synthetic"
-    generate_dataset(root, frames=4, seed=5, val_frames=2, lidar_config=LidarConfig.hdl64e(azimuth_step_deg=0.4))
-    return root
-
-
 def _sets(root: Path, *extra: str) -> list[str]:
     sets = [f"data.root={root}", "train.batch_size=1", "train.progress=false",
             "model.refiner.targets.rois_per_frame=16", *extra]
@@ -74,10 +65,10 @@ def _equal_states(a: dict, b: dict) -> bool:
 
 
 @pytest.mark.slow
-def test_the_same_seed_repeats_a_run_bit_for_bit_and_another_seed_does_not(tiny_data, tmp_path):
-    a = _seeded_run(tiny_data, tmp_path / "a", seed=0, caller_seed=11)
-    b = _seeded_run(tiny_data, tmp_path / "b", seed=0, caller_seed=12)
-    c = _seeded_run(tiny_data, tmp_path / "c", seed=1, caller_seed=11)
+def test_the_same_seed_repeats_a_run_bit_for_bit_and_another_seed_does_not(tiny_world, tmp_path):
+    a = _seeded_run(tiny_world, tmp_path / "a", seed=0, caller_seed=11)
+    b = _seeded_run(tiny_world, tmp_path / "b", seed=0, caller_seed=12)
+    c = _seeded_run(tiny_world, tmp_path / "c", seed=1, caller_seed=11)
     assert _equal_states(a["initial"], b["initial"]), "same train.seed, different initial weights"
     assert a["samples"] == b["samples"] and len(a["samples"]) == 3  # order and augmentation of each sample
     assert a["log"] == b["log"] and len(a["log"]) == 3  # every loss term, grad norm and lr, exactly
@@ -98,25 +89,25 @@ def _error_line(capsys) -> str:
     return err[-1]
 
 
-def test_a_refused_resume_leaves_the_runs_config_alone(tiny_data, tmp_path, capsys):
+def test_a_refused_resume_leaves_the_runs_config_alone(tiny_world, tmp_path, capsys):
     from apro3d.app.checkpoint import save_checkpoint
 
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.yaml").write_text("# the config last.pt was trained with\n")
     # no checkpoint to resume from
-    assert main(["train", str(CONFIG), "--out", str(run), "--resume", *_sets(tiny_data)]) == 2
+    assert main(["train", str(CONFIG), "--out", str(run), "--resume", *_sets(tiny_world)]) == 2
     assert "no checkpoint" in _error_line(capsys)
     assert (run / "config.yaml").read_text() == "# the config last.pt was trained with\n"
     # a checkpoint of another architecture
     save_checkpoint(run / "last.pt", {"architecture": "second", "model": {}})
-    assert main(["train", str(CONFIG), "--out", str(run), "--resume", *_sets(tiny_data)]) == 2
+    assert main(["train", str(CONFIG), "--out", str(run), "--resume", *_sets(tiny_world)]) == 2
     assert "architecture 'second'" in _error_line(capsys)
     assert (run / "config.yaml").read_text() == "# the config last.pt was trained with\n"
 
 
 @pytest.mark.slow
-def test_a_fresh_train_into_a_used_folder_is_refused_unless_overwrite(tiny_data, tmp_path, capsys):
+def test_a_fresh_train_into_a_used_folder_is_refused_unless_overwrite(tiny_world, tmp_path, capsys):
     from apro3d.app.checkpoint import save_checkpoint
 
     run = tmp_path / "run"
@@ -128,16 +119,16 @@ def test_a_fresh_train_into_a_used_folder_is_refused_unless_overwrite(tiny_data,
     (run / "notes.txt").write_text("mine\n")
     before = {p.name: p.read_bytes() for p in run.iterdir()}
 
-    assert main(["train", str(CONFIG), "--out", str(run), *_sets(tiny_data, "train.max_steps=1")]) == 2
+    assert main(["train", str(CONFIG), "--out", str(run), *_sets(tiny_world, "train.max_steps=1")]) == 2
     line = _error_line(capsys)
     assert "previous run" in line and "--resume" in line and "--overwrite" in line, line
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before
 
     with pytest.raises(SystemExit):  # argparse: the two are exclusive
-        main(["train", str(CONFIG), "--out", str(run), "--resume", "--overwrite", *_sets(tiny_data)])
+        main(["train", str(CONFIG), "--out", str(run), "--resume", "--overwrite", *_sets(tiny_world)])
     capsys.readouterr()
 
-    assert main(["train", str(CONFIG), "--out", str(run), "--overwrite", *_sets(tiny_data, "train.max_steps=1")]) == 0
+    assert main(["train", str(CONFIG), "--out", str(run), "--overwrite", *_sets(tiny_world, "train.max_steps=1")]) == 0
     assert [r["step"] for r in _log(run)] == [1]  # the old run's log is gone, not appended to
     # epoch_9.pt went with the old run (1 step of a 2-step epoch writes no epoch checkpoint)
     assert sorted(p.name for p in run.iterdir()) == ["config.yaml", "last.pt", "notes.txt", "train_log.jsonl"]
@@ -150,12 +141,12 @@ def test_a_fresh_train_into_a_used_folder_is_refused_unless_overwrite(tiny_data,
 
 
 @pytest.mark.slow
-def test_sigterm_checkpoints_and_exits_with_143(tiny_data, tmp_path):
+def test_sigterm_checkpoints_and_exits_with_143(tiny_world, tmp_path):
     from apro3d.app.checkpoint import load_checkpoint
 
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "apro3d.app", "train", str(CONFIG), "--out", str(run),
-                             *_sets(tiny_data, "train.epochs=100")],
+                             *_sets(tiny_world, "train.epochs=100")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     log = run / "train_log.jsonl"
     deadline = time.monotonic() + 400

@@ -42,15 +42,6 @@ def evil(tmp_path):
     return _evil_checkpoint(tmp_path / "evil" / "last.pt", marker), marker
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    from apro3d.datasets3d.synthetic import LidarConfig, generate_dataset
-
-    root = tmp_path_factory.mktemp("tiny") / "synthetic"
-    generate_dataset(root, frames=4, seed=5, val_frames=2, lidar_config=LidarConfig.hdl64e(azimuth_step_deg=0.4))
-    return root
-
-
 def _error_line(capsys) -> str:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("apro3d: error: "), err
@@ -94,9 +85,9 @@ def test_cli_readers_refuse_a_pickle_that_runs_code(evil, tmp_path, capsys, comm
     assert not marker.exists()
 
 
-def test_train_resume_refuses_a_pickle_that_runs_code(evil, tiny_data, capsys):
+def test_train_resume_refuses_a_pickle_that_runs_code(evil, tiny_world, capsys):
     path, marker = evil
-    sets = [f"data.root={tiny_data}", "train.batch_size=1", "train.progress=false"]
+    sets = [f"data.root={tiny_world}", "train.batch_size=1", "train.progress=false"]
     code = main(["train", str(CONFIG), "--out", str(path.parent), "--resume",
                  *[x for s in sets for x in ("--set", s)]])
     assert code == 2

@@ -27,11 +27,8 @@ WORKER = Path(__file__).with_name("_ddp_model_worker.py")
 
 
 @pytest.mark.slow
-def test_two_ranks_on_the_real_model_hold_identical_weights_and_match_the_oracle(tmp_path):
-    from apro3d.datasets3d.synthetic import LidarConfig, generate_dataset
-
-    data = tmp_path / "synthetic"
-    generate_dataset(data, frames=4, seed=5, val_frames=2, lidar_config=LidarConfig.hdl64e(azimuth_step_deg=0.4))
+def test_two_ranks_on_the_real_model_hold_identical_weights_and_match_the_oracle(tmp_path, tiny_world):
+    data = tiny_world
     ddp, oracle = tmp_path / "ddp", tmp_path / "oracle"
     for args in ([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                   str(WORKER), "ddp", str(ddp), str(data)],

@@ -131,14 +131,12 @@ def test_pending_and_failed_runs_stay_out_of_the_means(tmp_path):
 
 
 @pytest.mark.slow
-def test_curves_cli_runs_a_whole_schedule_past_the_configs_epochs(tmp_path):
+def test_curves_cli_runs_a_whole_schedule_past_the_configs_epochs(tmp_path, tiny_world):
     """Budget 3 steps, batch 1, 2 training frames, the config's ``train.epochs`` forced to 1 (2 steps):
     the run must still train its 3 steps (epochs extended), score, and write the report."""
     from apro3d.app.cli import main
-    from apro3d.datasets3d.synthetic import LidarConfig, generate_dataset
 
-    root = tmp_path / "synthetic"
-    generate_dataset(root, frames=4, seed=5, val_frames=2, lidar_config=LidarConfig.hdl64e(azimuth_step_deg=0.4))
+    root = tiny_world
     out = tmp_path / "curves"
     args = ["curves", str(REPO / "configs/synthetic/second.yaml"), "--steps", "3", "--seeds", "0",
             "--out", str(out), "--root", str(root), "--bn-batches", "1",
