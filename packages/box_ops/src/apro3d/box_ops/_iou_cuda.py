@@ -2,8 +2,9 @@
 
 The launchers take numba device arrays (``numba.cuda.to_device`` or ``numba.cuda.as_cuda_array`` of
 a torch tensor, zero-copy) and a numba stream, so the same code runs on a GPU and, for the tests,
-under ``NUMBA_ENABLE_CUDASIM=1``. The clipping is the CPU module's ``rect_inter_area`` compiled as a
-device function from the same Python source.
+under ``NUMBA_ENABLE_CUDASIM=1``; torch tensors reach them through ``cuda_launch.launch_torch``. The
+clipping is the CPU module's ``rect_inter_area`` compiled as a device function from the same Python
+source (``cuda_launch.device_twin``).
 
 This module is imported only when a CUDA tensor (or the simulator test) needs it, never by
 ``import apro3d.box_ops``; the kernels compile when a launcher is first called. ``cuda`` is a
@@ -19,6 +20,7 @@ import numba
 from numba import cuda
 
 from ._iou_cpu import SCRATCH, rect_inter_area
+from .cuda_launch import device_twin
 
 PAIR_BLOCK = 16  # 16 x 16 threads per block for the pairwise matrix
 AL_BLOCK = 256  # threads per block for aligned IoU
@@ -28,7 +30,7 @@ MASK_BLOCK = 64  # NMS bitmask: one 64-bit word per thread, 64 columns per word
 @functools.cache
 def _kernels():
     f64 = numba.float64
-    inter_area = cuda.jit(device=True)(rect_inter_area.py_func)
+    inter_area = device_twin(rect_inter_area, inline=False)
 
     @cuda.jit(device=True)
     def pair_iou(a, i, b, j, use_z, px, py):
@@ -227,24 +229,3 @@ def nms_reduce(mask, max_keep: int, removed, keep, count, stream=0, threads: int
     ``count``: (1,) int64.
     """
     _kernels()["nms_reduce"][1, threads, stream](mask, int(max_keep), removed, keep, count)
-
-
-def launch_torch(launcher, *args) -> None:
-    """Run ``launcher(*args, stream=...)`` with every torch tensor in ``args`` passed zero-copy.
-
-    Tensors are handed over through ``__cuda_array_interface__`` without the interface's stream
-    synchronisation: the kernel is queued on torch's current stream of the tensors' device, which
-    already orders it after whatever produced them. Outputs must be contiguous tensors (they are
-    written in place).
-    """
-    import torch
-
-    device = next(a.device for a in args if isinstance(a, torch.Tensor))
-    index = device.index if device.index is not None else torch.cuda.current_device()
-    with cuda.gpus[index]:
-        stream = cuda.external_stream(torch.cuda.current_stream(device).cuda_stream)
-        converted = [
-            cuda.as_cuda_array(a.detach().contiguous(), sync=False) if isinstance(a, torch.Tensor) else a
-            for a in args
-        ]
-        launcher(*converted, stream=stream)

@@ -238,22 +238,3 @@ def launch(name: str, *args, stream=0) -> None:
             k["three_interpolate"][_blocks(work), THREADS, stream](features, idx, weight, out)
     else:
         raise ValueError(f"name: expected one of {sorted(k)}, got {name!r}")
-
-
-def launch_torch(name: str, *args) -> None:
-    """``launch`` with torch CUDA tensors passed zero-copy on torch's current stream.
-
-    Inputs are made contiguous (a no-op when they are); outputs must be contiguous tensors, written
-    in place. ``sync=False``: the kernel is queued on the stream that produced the tensors.
-    """
-    import torch
-
-    device = next(a.device for a in args if isinstance(a, torch.Tensor))
-    index = device.index if device.index is not None else torch.cuda.current_device()
-    with torch.cuda.device(index), cuda.gpus[index]:
-        stream = cuda.external_stream(torch.cuda.current_stream(device).cuda_stream)
-        converted = [
-            cuda.as_cuda_array(a.detach().contiguous(), sync=False) if isinstance(a, torch.Tensor) else a
-            for a in args
-        ]
-        launch(name, *converted, stream=stream)

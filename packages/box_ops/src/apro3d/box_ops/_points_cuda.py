@@ -3,7 +3,8 @@
 ``first``: one thread per point tests every box in index order (the first hit is the lowest
 index, as on the CPU); ``mask``: one thread per (point, box) pair. Tests run in float64, from the
 per-box parameter table
-``(M, 8) = [cx, cy, cz, half_dx, half_dy, half_dz, cos(heading), sin(heading)]``.
+``(M, 8) = [cx, cy, cz, half_dx, half_dy, half_dz, cos(heading), sin(heading)]``, by the CPU
+kernels' own ``_inside`` (``inside.in_box_frame``) compiled as a device function.
 """
 
 from __future__ import annotations
@@ -11,23 +12,14 @@ from __future__ import annotations
 import numba
 from numba import cuda
 
+from .cuda_launch import device_twin
+from .points import _inside as _cpu_inside
+
 _THREADS = 256
 
 
-@cuda.jit(device=True, inline=True)
-def _inside(px, py, pz, params, j):
-    dz = pz - params[j, 2]
-    if abs(dz) > params[j, 5]:
-        return False
-    dx = px - params[j, 0]
-    dy = py - params[j, 1]
-    c = params[j, 6]
-    s = params[j, 7]
-    lx = dx * c + dy * s
-    if abs(lx) > params[j, 3]:
-        return False
-    ly = dy * c - dx * s
-    return abs(ly) <= params[j, 4]
+# the CPU kernels' test, compiled from the same source
+_inside = device_twin(_cpu_inside)
 
 
 @cuda.jit

@@ -86,11 +86,12 @@ def _pairwise(a: Any, b: Any, use_z: bool) -> Any:
         import torch
 
         from . import _iou_cuda
+        from .cuda_launch import launch_torch
 
         out = torch.zeros((n, m), dtype=_torch_dtype(dtype), device=a.device)
         if n and m:  # an empty tensor has no device pointer to hand over
             a_in, b_in = _cuda_input(a, dtype), _cuda_input(b, dtype)
-            _iou_cuda.launch_torch(_iou_cuda.iou_matrix, a_in, b_in, out, use_z)
+            launch_torch(_iou_cuda.iou_matrix, a_in, b_in, out, use_z)
         return out
     from . import _iou_cpu
 
@@ -109,11 +110,12 @@ def _aligned(a: Any, b: Any, use_z: bool) -> Any:
         import torch
 
         from . import _iou_cuda
+        from .cuda_launch import launch_torch
 
         out = torch.zeros((n,), dtype=_torch_dtype(dtype), device=a.device)
         if n:
             a_in, b_in = _cuda_input(a, dtype), _cuda_input(b, dtype)
-            _iou_cuda.launch_torch(_iou_cuda.iou_aligned, a_in, b_in, out, use_z)
+            launch_torch(_iou_cuda.iou_aligned, a_in, b_in, out, use_z)
         return out
     from . import _iou_cpu
 
@@ -181,10 +183,11 @@ def iou_2d(a: Any, b: Any) -> Any:
         import torch
 
         from . import _iou_cuda
+        from .cuda_launch import launch_torch
 
         out = torch.zeros((n, m), dtype=_torch_dtype(dtype), device=a.device)
         if n and m:
-            _iou_cuda.launch_torch(_iou_cuda.iou_2d, _cuda_input(a, dtype), _cuda_input(b, dtype), out)
+            launch_torch(_iou_cuda.iou_2d, _cuda_input(a, dtype), _cuda_input(b, dtype), out)
         return out
     from . import _iou_cpu
 

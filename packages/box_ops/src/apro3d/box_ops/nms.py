@@ -53,6 +53,7 @@ def _nms_sorted(sorted_boxes: Any, iou_threshold: float, max_keep: int) -> Any:
         import torch
 
         from . import _iou_cuda
+        from .cuda_launch import launch_torch
 
         if n == 0 or max_keep == 0:
             return torch.zeros((0,), dtype=torch.int64, device=sorted_boxes.device)
@@ -62,8 +63,8 @@ def _nms_sorted(sorted_boxes: Any, iou_threshold: float, max_keep: int) -> Any:
         removed = torch.zeros((words,), dtype=torch.uint64, device=dev)
         keep = torch.empty((min(n, max_keep),), dtype=torch.int64, device=dev)
         count = torch.zeros((1,), dtype=torch.int64, device=dev)
-        _iou_cuda.launch_torch(_iou_cuda.nms_mask, sorted_boxes, iou_threshold, mask)
-        _iou_cuda.launch_torch(_iou_cuda.nms_reduce, mask, max_keep, removed, keep, count)
+        launch_torch(_iou_cuda.nms_mask, sorted_boxes, iou_threshold, mask)
+        launch_torch(_iou_cuda.nms_reduce, mask, max_keep, removed, keep, count)
         return keep[: int(count.item())]
     from . import _iou_cpu
 

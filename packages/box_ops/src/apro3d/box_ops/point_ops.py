@@ -24,9 +24,10 @@ parallel (its 4096 sequential picks of ~3 us each are too short to split); ball 
 of at least the radius) and three-NN (BEV columns) build a grid per frame and run the queries in
 parallel, or whole frames in parallel when there are many small ones; the backward passes
 scatter-add per (frame, channel) row, without atomics and in a fixed order. CUDA tensors use
-numba.cuda kernels (``_point_ops_cuda``) reading the tensors zero-copy and launched on torch's
-current stream; their backward passes are torch ``scatter_add_``. Nothing compiles, and
-``numba.cuda`` is not imported, before first use.
+numba.cuda kernels (``_point_ops_cuda``) reading the tensors zero-copy and launched by
+``cuda_launch.launch_torch`` on the tensors' GPU and its current torch stream; their backward
+passes are torch ``scatter_add_``. Nothing compiles, and ``numba.cuda`` is not imported, before
+first use.
 
 Differences from OpenPCDet: its FPS never picks points within ~3 cm of the origin
 (``x² + y² + z² <= 1e-3``, its padding convention); this one treats every point alike. Its
@@ -114,10 +115,12 @@ def _torch_out(result: np.ndarray) -> Any:
     return torch.from_numpy(result)
 
 
-def _cuda():
+def _launch_cuda(name: str, *args) -> None:
+    """Kernel ``name`` of ``_point_ops_cuda`` on torch CUDA tensors (the tensors' GPU and stream)."""
     from . import _point_ops_cuda  # imports numba.cuda: first CUDA use only
+    from .cuda_launch import launch_torch
 
-    return _point_ops_cuda
+    launch_torch(_point_ops_cuda.launch, name, *args)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -141,7 +144,7 @@ def farthest_point_sample(xyz: Any, num_samples: int) -> Any:
         out = torch.empty((b, s), dtype=torch.int64, device=xyz.device)
         if b and s:
             scratch = torch.empty((b, n), dtype=torch.float64, device=xyz.device)
-            _cuda().launch_torch("fps", xyz, out, scratch)
+            _launch_cuda("fps", xyz, out, scratch)
         return out
     out = np.empty((b, s), dtype=np.int64)
     if b and s:
@@ -191,7 +194,7 @@ def ball_query(xyz: Any, centers: Any, radius: float, num_samples: int) -> tuple
         idx = torch.empty((b, s, k), dtype=torch.int64, device=xyz.device)
         count = torch.empty((b, s), dtype=torch.int64, device=xyz.device)
         if b and s:
-            _cuda().launch_torch("ball_query", xyz, centers, r, k, idx, count)
+            _launch_cuda("ball_query", xyz, centers, r, k, idx, count)
         return idx, count
     idx = np.empty((b, s, k), dtype=np.int64)
     count = np.empty((b, s), dtype=np.int64)
@@ -223,7 +226,7 @@ def _group_forward(features: Any, idx: Any) -> Any:
 
         out = torch.empty((b, c, s, k), dtype=features.dtype, device=features.device)
         if out.numel():
-            _cuda().launch_torch("group_points", features, idx.to(torch.int64), out)
+            _launch_cuda("group_points", features, idx.to(torch.int64), out)
         return out
     out = np.empty((b, c, s, k), dtype=_np(features).dtype)
     if out.size:
@@ -355,7 +358,7 @@ def three_nn(unknown: Any, known: Any) -> tuple[Any, Any]:
         dist = torch.empty((b, n, 3), dtype=unknown.dtype, device=unknown.device)
         idx = torch.empty((b, n, 3), dtype=torch.int64, device=unknown.device)
         if b and n:
-            _cuda().launch_torch("three_nn", unknown, known, dist, idx)
+            _launch_cuda("three_nn", unknown, known, dist, idx)
         return dist, idx
     dist = np.empty((b, n, 3), dtype=np.float64)
     idx = np.empty((b, n, 3), dtype=np.int64)
@@ -384,7 +387,7 @@ def _interp_forward(features: Any, idx: Any, weight: Any) -> Any:
 
         out = torch.empty((b, c, n), dtype=features.dtype, device=features.device)
         if out.numel():
-            _cuda().launch_torch("three_interpolate", features, idx.to(torch.int64), weight, out)
+            _launch_cuda("three_interpolate", features, idx.to(torch.int64), weight, out)
         return out
     f = _np(features)
     out = np.empty((b, c, n), dtype=f.dtype)

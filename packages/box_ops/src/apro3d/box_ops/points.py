@@ -13,7 +13,10 @@ Where it runs:
   cell; points in empty cells cost one lookup.
 - CUDA tensors: ``numba.cuda`` kernels (``_points_cuda``: one thread per point testing every box
   for the index, one thread per point-box pair for the mask), reading the tensors zero-copy and
-  launched on torch's current stream. ``numba.cuda`` is imported on first use only.
+  launched by ``cuda_launch.launch_torch`` on the tensors' GPU and its current torch stream.
+  ``numba.cuda`` is imported on first use only.
+
+The inside test is ``inside.in_box_frame``, the one every kernel shares.
 
 All tests are computed in float64 whatever the input dtype, from box parameters (centre, half
 sizes, cos/sin of the heading) prepared once per call.
@@ -27,6 +30,7 @@ import numba
 import numpy as np
 
 from ._arrays import check_array, check_boxes, check_same_kind, is_cuda, is_torch
+from .inside import in_box_frame
 
 __all__ = ["points_in_boxes", "points_in_boxes_mask"]
 
@@ -87,18 +91,9 @@ def _box_params_torch(boxes: Any, extra: np.ndarray) -> Any:
 
 @numba.njit(cache=True, inline="always")
 def _inside(px, py, pz, params, j):
-    dz = pz - params[j, _CZ]
-    if abs(dz) > params[j, _HZ]:
-        return False
-    dx = px - params[j, _CX]
-    dy = py - params[j, _CY]
-    c = params[j, _COS]
-    s = params[j, _SIN]
-    lx = dx * c + dy * s
-    if abs(lx) > params[j, _HX]:
-        return False
-    ly = dy * c - dx * s
-    return abs(ly) <= params[j, _HY]
+    # faces count as inside (strict_xy False); ``_points_cuda`` runs this same source on the GPU
+    return in_box_frame(px, py, pz, params[j, _CX], params[j, _CY], params[j, _CZ], params[j, _HX],
+                        params[j, _HY], params[j, _HZ], params[j, _COS], params[j, _SIN], False)[0]
 
 
 @numba.njit(cache=True)
@@ -276,7 +271,8 @@ def launch_points_in_boxes_cuda(points, params, out, *, mask: bool, stream=0) ->
 
 def _run_cuda(points: Any, boxes: Any, extra: np.ndarray, mask: bool) -> Any:
     import torch
-    from numba import cuda
+
+    from .cuda_launch import launch_torch
 
     params = _box_params_torch(boxes, extra)
     n, m = points.shape[0], boxes.shape[0]
@@ -289,16 +285,7 @@ def _run_cuda(points: Any, boxes: Any, extra: np.ndarray, mask: bool) -> Any:
         if not mask:
             out.fill_(-1)
         return out.view(torch.bool) if mask else out
-    pts = points.detach()
-    if pts.stride(-1) != 1:
-        pts = pts.contiguous()
-    device = points.device.index if points.device.index is not None else torch.cuda.current_device()
-    with torch.cuda.device(device), cuda.gpus[device]:
-        stream = cuda.external_stream(torch.cuda.current_stream().cuda_stream)
-        # sync=False: the kernel runs on the stream that produced the tensors, so it is ordered
-        # after them without numba synchronising that stream first
-        arrays = [cuda.as_cuda_array(t, sync=False) for t in (pts, params, out)]
-        launch_points_in_boxes_cuda(*arrays, mask=mask, stream=stream)
+    launch_torch(launch_points_in_boxes_cuda, points, params, out, mask=mask)
     return out.view(torch.bool) if mask else out
 
 

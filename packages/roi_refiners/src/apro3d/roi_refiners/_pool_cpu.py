@@ -7,17 +7,13 @@ import math
 import numba
 import numpy as np
 
+from apro3d.box_ops.inside import in_box_frame
+
 
 @numba.njit(cache=True, inline="always")
 def _inside(x, y, z, cx, cy, cz, hx, hy, hz, cosa, sina):
-    # z first: cheapest rejection. Strict in x/y, inclusive in z, as the official roipoint_pool3d.
-    if abs(z - cz) > hz:
-        return False
-    sx = x - cx
-    sy = y - cy
-    lx = sx * cosa + sy * sina
-    ly = -sx * sina + sy * cosa
-    return abs(lx) < hx and abs(ly) < hy
+    # strict in x/y, inclusive in z, as the official roipoint_pool3d
+    return in_box_frame(x, y, z, cx, cy, cz, hx, hy, hz, cosa, sina, True)[0]
 
 
 @numba.njit(parallel=True, cache=True)

@@ -11,18 +11,15 @@ import math
 
 from numba import cuda, float64, int32
 
+from apro3d.box_ops.cuda_launch import device_twin
+
+from ._pool_cpu import _inside as _cpu_inside
+
 _THREADS = 128
 
 
-@cuda.jit(device=True, inline=True)
-def _inside(x, y, z, cx, cy, cz, hx, hy, hz, cosa, sina):
-    if abs(z - cz) > hz:
-        return False
-    sx = x - cx
-    sy = y - cy
-    lx = sx * cosa + sy * sina
-    ly = -sx * sina + sy * cosa
-    return abs(lx) < hx and abs(ly) < hy
+# the CPU kernel's test, compiled from the same source
+_inside = device_twin(_cpu_inside)
 
 
 @cuda.jit
@@ -90,15 +87,12 @@ def _pool_indices_kernel(xyz, frame_start, boxes, box_frame, num_samples, out_id
         s += _THREADS
 
 
-def pool_indices_cuda(xyz, frame_start, boxes, box_frame, num_samples, out_idx, out_count):
-    """Same contract as ``_pool_cpu.pool_indices_cpu``; arguments are CUDA arrays (or torch CUDA
-    tensors through ``__cuda_array_interface__``)."""
+def pool_indices_cuda(xyz, frame_start, boxes, box_frame, num_samples, out_idx, out_count, stream=0):
+    """Same contract as ``_pool_cpu.pool_indices_cpu``; arguments are numba device arrays (torch CUDA
+    tensors go through ``apro3d.box_ops.cuda_launch.launch_torch``, which picks the stream)."""
     n = boxes.shape[0]
     if n == 0:
         return
-    import torch
-
-    stream = cuda.external_stream(torch.cuda.current_stream().cuda_stream) if torch.cuda.is_available() else 0
     _pool_indices_kernel[n, _THREADS, stream](
         xyz, frame_start, boxes, box_frame, num_samples, out_idx, out_count
     )

@@ -13,20 +13,17 @@ import math
 import numba
 import numpy as np
 
+from apro3d.box_ops.inside import in_box_frame
+
 
 @numba.njit(cache=True, inline="always")
 def voxel_of(x, y, z, cx, cy, cz, dx, dy, dz, cosa, sina, gx, gy, gz):
     """Flat voxel (within the ROI) of a point, or -1 outside. Inside: |z - cz| <= dz / 2 and, in the
     ROI's frame, |x| < dx / 2 + 1e-5, |y| < dy / 2 + 1e-5 (OpenPCDet's test); indices clamped to the grid."""
-    if abs(z - cz) > dz / 2.0:
+    inside, lx, ly, lz = in_box_frame(x, y, z, cx, cy, cz, dx / 2.0 + 1e-5, dy / 2.0 + 1e-5, dz / 2.0,
+                                      cosa, sina, True)
+    if not inside:
         return -1
-    sx = x - cx
-    sy = y - cy
-    lx = sx * cosa + sy * sina
-    ly = -sx * sina + sy * cosa
-    if not (abs(lx) < dx / 2.0 + 1e-5 and abs(ly) < dy / 2.0 + 1e-5):
-        return -1
-    lz = z - cz
     xi = min(max(int((lx + dx / 2.0) / (dx / gx)), 0), gx - 1)
     yi = min(max(int((ly + dy / 2.0) / (dy / gy)), 0), gy - 1)
     zi = min(max(int((lz + dz / 2.0) / (dz / gz)), 0), gz - 1)

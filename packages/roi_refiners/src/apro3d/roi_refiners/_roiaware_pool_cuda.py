@@ -4,8 +4,8 @@ Same layout and results as ``_roiaware_pool_cpu`` (see there). The point-in-voxe
 grid (points x ROIs) into a code array; counting and filling then walk each ROI's codes in point order
 with one thread per ROI (as OpenPCDet's collect kernel), so the entries — and therefore the max-pool
 argmax among ties — equal the CPU kernels' exactly. Pooling: one thread per (ROI, channel).
-The ``launch_*`` functions take device arrays (torch CUDA tensors through ``__cuda_array_interface__``,
-or host arrays under ``NUMBA_ENABLE_CUDASIM=1``).
+The ``launch_*`` functions take numba device arrays (or host arrays under ``NUMBA_ENABLE_CUDASIM=1``)
+and a stream; torch CUDA tensors reach them through ``apro3d.box_ops.cuda_launch.launch_torch``.
 """
 
 from __future__ import annotations
@@ -14,24 +14,15 @@ import math
 
 from numba import cuda, float64
 
+from apro3d.box_ops.cuda_launch import device_twin
+
+from ._roiaware_pool_cpu import voxel_of
+
 _THREADS = 128
 
 
-@cuda.jit(device=True, inline=True)
-def _voxel_of(x, y, z, cx, cy, cz, dx, dy, dz, cosa, sina, gx, gy, gz):
-    if abs(z - cz) > dz / 2.0:
-        return -1
-    sx = x - cx
-    sy = y - cy
-    lx = sx * cosa + sy * sina
-    ly = -sx * sina + sy * cosa
-    if not (abs(lx) < dx / 2.0 + 1e-5 and abs(ly) < dy / 2.0 + 1e-5):
-        return -1
-    lz = z - cz
-    xi = min(max(int((lx + dx / 2.0) / (dx / gx)), 0), gx - 1)
-    yi = min(max(int((ly + dy / 2.0) / (dy / gy)), 0), gy - 1)
-    zi = min(max(int((lz + dz / 2.0) / (dz / gz)), 0), gz - 1)
-    return (xi * gy + yi) * gz + zi
+# the CPU kernels' voxel assignment (and its inside test), compiled from the same source
+_voxel_of = device_twin(voxel_of)
 
 
 @cuda.jit
@@ -112,49 +103,43 @@ def _avg_kernel(features, roi_start, point, voxel, count, pooled, g):
             pooled[v, c] /= count[v]
 
 
-def _stream():
-    import torch
-
-    return cuda.external_stream(torch.cuda.current_stream().cuda_stream) if torch.cuda.is_available() else 0
-
-
-def launch_codes(xyz, frame_start, rois, roi_frame, gx, gy, gz, codes, stream=None):
+def launch_codes(xyz, frame_start, rois, roi_frame, gx, gy, gz, codes, stream=0):
     """codes (R, M) int64, M >= the largest frame's point count: flat voxel of each frame point or -1."""
     r, m = codes.shape
     if r == 0 or m == 0:
         return
     grid = ((m + _THREADS - 1) // _THREADS, r)
-    _codes_kernel[grid, _THREADS, _stream() if stream is None else stream](
+    _codes_kernel[grid, _THREADS, stream](
         xyz, frame_start, rois, roi_frame, gx, gy, gz, codes)
 
 
-def launch_count(frame_start, roi_frame, codes, max_points, count, total, stream=None):
+def launch_count(frame_start, roi_frame, codes, max_points, count, total, stream=0):
     """count (R, G) zeroed, total (R,): as ``count_cpu``."""
     r = codes.shape[0]
     if r == 0:
         return
-    _count_kernel[(r + 63) // 64, 64, _stream() if stream is None else stream](
+    _count_kernel[(r + 63) // 64, 64, stream](
         frame_start, roi_frame, codes, max_points, count, total)
 
 
-def launch_fill(frame_start, roi_frame, codes, max_points, roi_start, g, fill, out_point, out_voxel, stream=None):
+def launch_fill(frame_start, roi_frame, codes, max_points, roi_start, g, fill, out_point, out_voxel, stream=0):
     """fill (R, G) zeroed scratch; the entries as ``fill_cpu``."""
     r = codes.shape[0]
     if r == 0:
         return
-    _fill_kernel[(r + 63) // 64, 64, _stream() if stream is None else stream](
+    _fill_kernel[(r + 63) // 64, 64, stream](
         frame_start, roi_frame, codes, max_points, roi_start, g, fill, out_point, out_voxel)
 
 
-def launch_max(features, roi_start, point, voxel, pooled, argmax, stream=None):
+def launch_max(features, roi_start, point, voxel, pooled, argmax, stream=0):
     r, c = roi_start.shape[0] - 1, features.shape[1]
     if r == 0 or c == 0:
         return
-    _max_kernel[r, c, _stream() if stream is None else stream](features, roi_start, point, voxel, pooled, argmax)
+    _max_kernel[r, c, stream](features, roi_start, point, voxel, pooled, argmax)
 
 
-def launch_avg(features, roi_start, point, voxel, count, pooled, g, stream=None):
+def launch_avg(features, roi_start, point, voxel, count, pooled, g, stream=0):
     r, c = roi_start.shape[0] - 1, features.shape[1]
     if r == 0 or c == 0:
         return
-    _avg_kernel[r, c, _stream() if stream is None else stream](features, roi_start, point, voxel, count, pooled, g)
+    _avg_kernel[r, c, stream](features, roi_start, point, voxel, count, pooled, g)

@@ -83,9 +83,11 @@ def pool_point_indices(
     start_c = frame_start.to(torch.int64).contiguous()
     frame_c = box_frame.to(torch.int64).contiguous()
     if dev.type == "cuda":
+        from apro3d.box_ops.cuda_launch import launch_torch
+
         from ._pool_cuda import pool_indices_cuda
 
-        pool_indices_cuda(xyz_c, start_c, boxes_c, frame_c, num_samples, idx, count)
+        launch_torch(pool_indices_cuda, xyz_c, start_c, boxes_c, frame_c, num_samples, idx, count)
     elif dev.type == "cpu":
         from ._pool_cpu import pool_indices_cpu
 

@@ -109,12 +109,14 @@ def assign_roi_voxels(xyz: Tensor, batch_index: Tensor, rois: Tensor, roi_frame:
         count_cpu(xyz_s.numpy(), frame_start.numpy(), boxes.numpy(), frames.numpy(), gx, gy, gz,
                   max_points_per_voxel, count.numpy(), total.numpy())
     elif dev.type == "cuda":
+        from apro3d.box_ops.cuda_launch import launch_torch
+
         from ._roiaware_pool_cuda import launch_codes, launch_count, launch_fill
 
         width = int(counts.max()) if counts.numel() else 0
         codes = torch.empty((r, width), dtype=torch.int64, device=dev)
-        launch_codes(xyz_s, frame_start, boxes, frames, gx, gy, gz, codes)
-        launch_count(frame_start, frames, codes, max_points_per_voxel, count, total)
+        launch_torch(launch_codes, xyz_s, frame_start, boxes, frames, gx, gy, gz, codes)
+        launch_torch(launch_count, frame_start, frames, codes, max_points_per_voxel, count, total)
     else:
         raise ValueError(f"xyz: expected a CPU or CUDA tensor, got device {dev}")
     roi_start = torch.zeros(r + 1, dtype=torch.int64, device=dev)
@@ -127,7 +129,8 @@ def assign_roi_voxels(xyz: Tensor, batch_index: Tensor, rois: Tensor, roi_frame:
         fill_cpu(xyz_s.numpy(), frame_start.numpy(), boxes.numpy(), frames.numpy(), gx, gy, gz,
                  max_points_per_voxel, roi_start.numpy(), fill.numpy(), point.numpy(), voxel.numpy())
     else:
-        launch_fill(frame_start, frames, codes, max_points_per_voxel, roi_start, g, fill, point, voxel)
+        launch_torch(launch_fill, frame_start, frames, codes, max_points_per_voxel, roi_start, g, fill, point,
+                     voxel)
     return RoiVoxelAssignment(point=order[point], voxel=voxel, roi_start=roi_start,
                               count=count.view(r, gx, gy, gz), out_size=size, num_points=n)
 
@@ -156,9 +159,11 @@ class _MaxPool(torch.autograd.Function):
 
             max_pool_cpu(f.numpy(), roi_start.numpy(), point.numpy(), voxel.numpy(), pooled.numpy(), argmax.numpy())
         else:
+            from apro3d.box_ops.cuda_launch import launch_torch
+
             from ._roiaware_pool_cuda import launch_max
 
-            launch_max(f, roi_start, point, voxel, pooled, argmax)
+            launch_torch(launch_max, f, roi_start, point, voxel, pooled, argmax)
         ctx.save_for_backward(argmax)
         ctx.num_points = f.shape[0]
         ctx.mark_non_differentiable(argmax)
@@ -186,9 +191,11 @@ class _AvgPool(torch.autograd.Function):
             avg_pool_cpu(f.numpy(), roi_start.numpy(), point.numpy(), voxel.numpy(), flat_count.numpy(),
                          pooled.numpy(), g)
         else:
+            from apro3d.box_ops.cuda_launch import launch_torch
+
             from ._roiaware_pool_cuda import launch_avg
 
-            launch_avg(f, roi_start, point, voxel, flat_count, pooled, g)
+            launch_torch(launch_avg, f, roi_start, point, voxel, flat_count, pooled, g)
         ctx.save_for_backward(point, voxel, flat_count)
         ctx.num_points = f.shape[0]
         return pooled
