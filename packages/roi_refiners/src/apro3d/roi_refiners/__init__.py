@@ -12,6 +12,11 @@ from apro3d.box_ops.lazy import lazy_exports
 __version__ = "0.1.0"
 
 _EXPORTS = {
+    "RoiHead": "roi_head",
+    "RoiExtractor": "roi_head",
+    "PointPoolExtractor": "extractors",
+    "RoiAwareExtractor": "extractors",
+    "PointRCNNPoolExtractor": "extractors",
     "RoiFeatureEncoder": "roi_feature_encoder",
     "RoiFeatureEncoderConfig": "roi_feature_encoder",
     "PoolSource": "roi_feature_encoder",

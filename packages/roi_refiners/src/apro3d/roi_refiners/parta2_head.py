@@ -25,13 +25,13 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import FeatureSpec, GroundTruth, PointFeatures, RefinerOutput, RPNOutput
+from apro3d.box_ops.structures import PointFeatures
 
-from .box_coding import decode_residuals
+from .extractors import RoiAwareExtractor
 from .heads import RefinementHeads
-from .losses import RefinementLoss, RefinementLossConfig
-from .roiaware_pool import assign_roi_voxels, roiaware_avg_pool, roiaware_max_pool
-from .target_sampler import RoiTargetConfig, RoiTargetSampler, prepare_rois
+from .losses import RefinementLossConfig
+from .roi_head import RoiHead
+from .target_sampler import RoiTargetConfig
 
 __all__ = ["PARTA2_TARGETS", "PartA2FCHeadConfig", "PartA2FCHead", "parta2_head_from_openpcdet"]
 
@@ -104,18 +104,23 @@ def _subm_block(sb, c_in: int, c_out: int, indice_key: str):
                                nn.BatchNorm1d(c_out, eps=1e-3, momentum=0.01), nn.ReLU())
 
 
-class PartA2FCHead(nn.Module):
-    """Part-A²'s refiner (``Refiner`` protocol), class-agnostic: one confidence and 7 residuals per ROI.
+class PartA2FCHead(RoiHead):
+    """Part-A²'s refiner (``RoiHead`` parts: ``RoiAwareExtractor`` -> the two sparse branches ->
+    ``RefinementHeads``; ``Refiner`` protocol), class-agnostic: one confidence and 7 residuals per ROI.
 
-    ``forward(rpn_output, gt)``: eval (or no ``gt``) refines every valid proposal in the proposals'
-    (B, K) layout; training with ``gt`` samples ``targets.rois_per_frame`` ROIs per frame (GT boxes added)
-    and returns the (B, S) sampled ROIs refined, with ``refine_cls``, ``refine_reg``, ``refine_corner``.
-    Score = sigmoid(logit); label = the ROI's label.
+    ``forward(rpn_output, gt)`` is ``RoiHead``'s: eval (or no ``gt``) refines every valid proposal in
+    the proposals' (B, K) layout; training with ``gt`` samples ``targets.rois_per_frame`` ROIs per frame
+    (GT boxes added) and returns the (B, S) sampled ROIs refined, with ``refine_cls``, ``refine_reg``,
+    ``refine_corner``. Score = sigmoid(logit); label = the ROI's label.
     """
 
     def __init__(self, config: PartA2FCHeadConfig | None = None) -> None:
-        super().__init__()
-        self.config = cfg = config or PartA2FCHeadConfig()
+        cfg = config or PartA2FCHeadConfig()
+        super().__init__(cfg.num_classes, cfg.targets, cfg.loss)
+        self.config = cfg
+        self.extractor = RoiAwareExtractor(cfg.rpn_features, cfg.rpn_channels, cfg.part_features, cfg.pool_size,
+                                           cfg.max_points_per_voxel, cfg.seg_score_threshold,
+                                           cfg.detach_pooled_features)
         sb = _spconv_backend()
         half = cfg.num_features // 2
         self.conv_part = sb.SparseSequential(_subm_block(sb, 4, 64, "rcnn_subm1"),
@@ -125,9 +130,7 @@ class PartA2FCHead(nn.Module):
         g = cfg.pool_size
         self.heads = RefinementHeads(cfg.num_features * g * g * g, cfg.shared_fc, cfg.cls_fc, cfg.reg_fc,
                                      cfg.dropout, code_size=7)
-        self.sampler = RoiTargetSampler(cfg.targets)
-        self.loss = RefinementLoss(cfg.loss)
-        self.required_features = [FeatureSpec(cfg.rpn_features, cfg.rpn_channels), FeatureSpec(cfg.part_features, 4)]
+        self.required_features = list(self.extractor.required_features)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -141,35 +144,11 @@ class PartA2FCHead(nn.Module):
         nn.init.normal_(self.heads.reg.out.weight, mean=0.0, std=0.001)
 
     # ------------------------------------------------------------------------------------------
-    def _check_features(self, features: Mapping[str, PointFeatures]) -> tuple[PointFeatures, PointFeatures]:
-        missing = [s.name for s in self.required_features if s.name not in features]
-        if missing:
-            raise ValueError(f"rpn_output.features: expected maps {[s.name for s in self.required_features]}, "
-                             f"missing {missing}; offered {sorted(features)}")
-        for s in self.required_features:
-            ch = features[s.name].channels
-            if ch != s.channels:
-                raise ValueError(f"rpn_output.features[{s.name!r}]: expected {s.channels} channels, got {ch}")
-        rpn, part = features[self.config.rpn_features], features[self.config.part_features]
-        if len(rpn) != len(part):
-            raise ValueError(f"rpn_output.features: expected {self.config.part_features!r} at the points of "
-                             f"{self.config.rpn_features!r} ({len(rpn)}), got {len(part)} points")
-        return rpn, part
-
     def pool(self, rpn: PointFeatures, part: PointFeatures, rois: Tensor, roi_frame: Tensor,
              batch_size: int) -> tuple[Tensor, Tensor, Tensor]:
-        """RoI-aware pooling of R ROIs (R, 7): max-pooled RPN features (R, g, g, g, C), avg-pooled part
-        features (R, g, g, g, 4), points per voxel (R, g, g, g)."""
-        cfg = self.config
-        a = assign_roi_voxels(rpn.xyz, rpn.batch_index, rois, roi_frame, batch_size, cfg.pool_size,
-                              cfg.max_points_per_voxel)
-        feats = rpn.features.detach() if cfg.detach_pooled_features else rpn.features
-        pf = part.features.detach() if cfg.detach_pooled_features else part.features
-        score = pf[:, 3:4].detach()
-        parts = pf[:, 0:3] * (score >= cfg.seg_score_threshold).to(pf.dtype)
-        pooled_rpn, _ = roiaware_max_pool(feats, a)
-        pooled_part = roiaware_avg_pool(torch.cat([parts, score], dim=1), a)
-        return pooled_rpn, pooled_part, a.count
+        """The extractor: RoI-aware pooling of R ROIs (R, 7): max-pooled RPN features (R, g, g, g, C),
+        avg-pooled part features (R, g, g, g, 4), points per voxel (R, g, g, g)."""
+        return self.extractor.pool(rpn, part, rois, roi_frame, batch_size)
 
     def encode(self, pooled_rpn: Tensor, pooled_part: Tensor, count: Tensor) -> Tensor:
         """Sparse convs over the non-empty voxels -> (R, num_features * g^3) (zero for empty voxels)."""
@@ -192,34 +171,12 @@ class PartA2FCHead(nn.Module):
         # channel-major flattening (c, x, y, z), as OpenPCDet's dense().view(R, -1)
         return dense.permute(0, 4, 1, 2, 3).reshape(r, -1)
 
-    def _refine(self, features, rois: Tensor, labels: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-        b, k = valid.shape
-        frame, slot = valid.nonzero(as_tuple=True)
-        flat = rois[frame, slot, :7]
-        cls = rois.new_zeros((b, k))
-        reg = rois.new_zeros((b, k, 7))
-        if flat.shape[0] == 0:
-            return cls, reg
-        rpn, part = features
-        pooled_rpn, pooled_part, count = self.pool(rpn, part, flat, frame, b)
-        c, r = self.heads(self.encode(pooled_rpn, pooled_part, count))
-        return cls.index_put((frame, slot), c), reg.index_put((frame, slot), r)
+    # -- RoiHead parts ---------------------------------------------------------------------------
+    def encode_rois(self, extracted: tuple[Tensor, Tensor, Tensor], rois: Tensor, labels: Tensor) -> Tensor:
+        return self.encode(*extracted)
 
-    def forward(self, rpn_output: RPNOutput, gt: GroundTruth | None = None) -> RefinerOutput:
-        cfg = self.config
-        features = self._check_features(rpn_output.features)
-        props = rpn_output.proposals
-        rois, labels, valid, targets = prepare_rois(props, gt, cfg.num_classes, self.sampler, self.training)
-        cls, reg = self._refine(features, rois, labels, valid)
-        boxes = torch.where(valid.unsqueeze(-1), decode_residuals(reg, rois), 0.0)
-        scores = torch.sigmoid(cls) * valid.to(cls.dtype)
-        losses: dict[str, Tensor] = {}
-        if targets is not None:
-            # a zero attached to the parameters, so that a batch without any ROI still has a graph
-            anchor = sum(p.sum() for p in self.heads.parameters()) * 0.0
-            losses = self.loss(cls, reg, targets, anchor=anchor)
-        return RefinerOutput(boxes=boxes, scores=scores, labels=torch.where(valid, labels, 0), valid=valid,
-                             losses=losses)
+    def run_heads(self, encoded: Tensor) -> tuple[Tensor, Tensor]:
+        return self.heads(encoded)
 
 
 # ----------------------------------------------------------------------------------------------

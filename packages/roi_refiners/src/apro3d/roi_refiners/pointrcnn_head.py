@@ -30,18 +30,14 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import (
-    FeatureSpec,
-    GroundTruth,
-    PointFeatures,
-    RefinerOutput,
-    RPNOutput,
-)
+from apro3d.box_ops.pointnet import SetAbstraction, SharedMLP
+from apro3d.box_ops.structures import PointFeatures
 
-from .box_coding import decode_residuals
-from .losses import RefinementLoss, RefinementLossConfig
-from .pooling import PooledPoints, pool_points
-from .target_sampler import RoiTargetConfig, RoiTargetSampler, prepare_rois
+from .extractors import PointRCNNPoolExtractor
+from .losses import RefinementLossConfig
+from .pooling import PooledPoints
+from .roi_head import RoiHead
+from .target_sampler import RoiTargetConfig
 
 __all__ = ["PointRCNNHeadConfig", "PointRCNNHead", "RoiSetAbstraction", "pointrcnn_head_from_openpcdet"]
 
@@ -118,20 +114,6 @@ class PointRCNNHeadConfig:
             raise ValueError(f"dropout: expected a probability in [0, 1), got {self.dropout}")
 
 
-def _conv_relu(channels: Sequence[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for c_in, c_out in zip(channels[:-1], channels[1:], strict=True):
-        layers += [nn.Conv2d(c_in, c_out, kernel_size=1), nn.ReLU()]
-    return nn.Sequential(*layers)
-
-
-def _shared_mlp(channels: Sequence[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for c_in, c_out in zip(channels[:-1], channels[1:], strict=True):
-        layers += [nn.Conv2d(c_in, c_out, kernel_size=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU()]
-    return nn.Sequential(*layers)
-
-
 def _fc_layers(c_in: int, widths: Sequence[int], c_out: int, dropout: float) -> nn.Sequential:
     layers: list[nn.Module] = []
     for k, w in enumerate(widths):
@@ -143,8 +125,9 @@ def _fc_layers(c_in: int, widths: Sequence[int], c_out: int, dropout: float) -> 
     return nn.Sequential(*layers)
 
 
-class RoiSetAbstraction(nn.Module):
-    """A single-scale PointNet++ SA layer on per-ROI point sets, relative xyz concatenated first.
+class RoiSetAbstraction(SetAbstraction):
+    """A single-scale PointNet++ SA layer (``apro3d.box_ops.pointnet.SetAbstraction``) on per-ROI point
+    sets, relative xyz concatenated first.
 
     ``(xyz (R, M, 3), features (R, C, M)) -> (new_xyz (R, S, 3) | None, new_features (R, C', S))``;
     with ``npoint`` None all M points form one group (absolute xyz, as the original ``GroupAll``)
@@ -153,42 +136,32 @@ class RoiSetAbstraction(nn.Module):
 
     def __init__(self, npoint: int | None, radius: float | None, nsample: int | None,
                  mlp: Sequence[int], in_channels: int) -> None:
-        super().__init__()
-        self.npoint, self.radius, self.nsample = npoint, radius, nsample
-        self.mlps = nn.ModuleList([_shared_mlp([in_channels + 3, *mlp])])
-        self.out_channels = mlp[-1]
-
-    def forward(self, xyz: Tensor, features: Tensor) -> tuple[Tensor | None, Tensor]:
-        if self.npoint is None:
-            grouped = torch.cat([xyz.transpose(1, 2).unsqueeze(2), features.unsqueeze(2)], dim=1)
-            return None, self.mlps[0](grouped).max(dim=3).values
-        from apro3d.box_ops.point_ops import ball_query, farthest_point_sample, group_points
-
-        idx = farthest_point_sample(xyz.detach(), self.npoint)
-        new_xyz = torch.gather(xyz, 1, idx.unsqueeze(-1).expand(-1, -1, 3))
-        nbr, _ = ball_query(xyz.detach(), new_xyz.detach(), self.radius, self.nsample)  # centres: count >= 1
-        rel = group_points(xyz.transpose(1, 2).contiguous(), nbr) - new_xyz.transpose(1, 2).unsqueeze(-1)
-        grouped = torch.cat([rel, group_points(features.contiguous(), nbr)], dim=1)
-        return new_xyz, self.mlps[0](grouped).max(dim=3).values
+        scales = ((), ()) if npoint is None else ((radius,), (nsample,))
+        super().__init__(npoint, *scales, (mlp,), in_channels)
+        self.radius, self.nsample = radius, nsample
 
 
-class PointRCNNHead(nn.Module):
-    """The PointRCNN refiner; follows the ``Refiner`` protocol of ``apro3d.box_ops.structures``.
+class PointRCNNHead(RoiHead):
+    """The PointRCNN refiner (``RoiHead`` parts: ``PointRCNNPoolExtractor`` -> xyz up / merge layers
+    and the SA layers -> ``cls_layers`` / ``reg_layers``); the ``Refiner`` protocol of
+    ``apro3d.box_ops.structures``.
 
-    ``forward(rpn_output, gt)``: eval (or no ``gt``) refines every valid proposal in the proposals'
-    (B, K) layout; training with ``gt`` re-samples ``targets.rois_per_frame`` ROIs per frame and
-    returns ``refine_cls``, ``refine_reg``, ``refine_corner``. Boxes are decoded in each ROI's
-    canonical frame; score = sigmoid(logit) (class-agnostic); label = the ROI's label.
+    ``forward(rpn_output, gt)`` is ``RoiHead``'s: eval (or no ``gt``) refines every valid proposal in
+    the proposals' (B, K) layout; training with ``gt`` re-samples ``targets.rois_per_frame`` ROIs per
+    frame and returns ``refine_cls``, ``refine_reg``, ``refine_corner``. Boxes are decoded in each
+    ROI's canonical frame; score = sigmoid(logit) (class-agnostic); label = the ROI's label.
     """
 
     def __init__(self, config: PointRCNNHeadConfig | None = None) -> None:
-        super().__init__()
-        self.config = cfg = config or PointRCNNHeadConfig()
-        self.required_features: list[FeatureSpec] = [FeatureSpec(cfg.features, cfg.feature_channels),
-                                                     FeatureSpec(cfg.scores, 1)]
+        cfg = config or PointRCNNHeadConfig()
+        super().__init__(cfg.num_classes, cfg.targets, cfg.loss)
+        self.config = cfg
+        self.extractor = PointRCNNPoolExtractor(cfg.features, cfg.feature_channels, cfg.scores, cfg.num_points,
+                                                cfg.pool_extra_width, cfg.depth_normalizer)
+        self.required_features = list(self.extractor.required_features)
         c_up = cfg.xyz_up_layer[-1]
-        self.xyz_up_layer = _conv_relu([5, *cfg.xyz_up_layer])
-        self.merge_down_layer = _conv_relu([c_up + cfg.feature_channels, c_up])
+        self.xyz_up_layer = SharedMLP([5, *cfg.xyz_up_layer], norm=False)
+        self.merge_down_layer = SharedMLP([c_up + cfg.feature_channels, c_up], norm=False)
         self.SA_modules = nn.ModuleList()
         c = c_up
         for k in range(len(cfg.sa_mlps)):
@@ -197,8 +170,6 @@ class PointRCNNHead(nn.Module):
             c = sa.out_channels
         self.cls_layers = _fc_layers(c, cfg.cls_fc, 1, cfg.dropout)
         self.reg_layers = _fc_layers(c, cfg.reg_fc, 7, cfg.dropout)
-        self.sampler = RoiTargetSampler(cfg.targets)
-        self.loss = RefinementLoss(cfg.loss)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -214,21 +185,11 @@ class PointRCNNHead(nn.Module):
     # ------------------------------------------------------------------------------------------
     def pool(self, features: Mapping[str, PointFeatures], rois: Tensor, roi_frame: Tensor,
              batch_size: int) -> PooledPoints:
-        """Pooled points (R, M, 3) canonical and (R, M, 2 + C) ``[score, depth, features]``."""
-        cfg = self.config
-        feats, scores = features[cfg.features], features[cfg.scores]
-        if len(feats) != len(scores) or not torch.equal(feats.batch_index, scores.batch_index):
-            raise ValueError(f"rpn_output.features: expected {cfg.features!r} and {cfg.scores!r} at the same "
-                             f"points, got {len(feats)} and {len(scores)} points")
-        depth = feats.xyz.detach().norm(dim=1, keepdim=True) / cfg.depth_normalizer - 0.5
-        joined = torch.cat([scores.features.detach().to(feats.features.dtype), depth.to(feats.features.dtype),
-                            feats.features.detach()], dim=1)
-        pf = PointFeatures(feats.xyz.detach(), joined, feats.batch_index, feats.stride)
-        return pool_points(pf, rois, roi_frame, cfg.num_points, cfg.pool_extra_width, batch_size,
-                           shuffle=self.training, detach=True)
+        """The extractor: pooled points (R, M, 3) canonical and (R, M, 2 + C) ``[score, depth, features]``."""
+        return self.extractor(features, rois, roi_frame, batch_size)
 
-    def head(self, pooled: PooledPoints) -> tuple[Tensor, Tensor]:
-        """cls logits (R,) and residuals (R, 7) from pooled points."""
+    def encode_points(self, pooled: PooledPoints) -> Tensor:
+        """The encoder: (R, C, 1) per-ROI features from pooled points."""
         xyz = pooled.xyz.contiguous()
         prefix = torch.cat([xyz, pooled.features[..., :2].to(xyz.dtype)], dim=-1)  # (R, M, 5)
         up = self.xyz_up_layer(prefix.transpose(1, 2).unsqueeze(-1))
@@ -240,41 +201,18 @@ class PointRCNNHead(nn.Module):
                 xyz = new_xyz
         if x.shape[2] != 1:  # the last layer is not a group-all: pool what is left
             x = x.max(dim=2, keepdim=True).values
-        cls = self.cls_layers(x).reshape(-1)
-        reg = self.reg_layers(x).reshape(-1, 7)
-        return cls, reg
+        return x
 
-    def _refine(self, features, rois: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-        b, k = valid.shape
-        frame, slot = valid.nonzero(as_tuple=True)
-        flat_rois = rois[frame, slot, :7]
-        cls = rois.new_zeros((b, k))
-        reg = rois.new_zeros((b, k, 7))
-        if flat_rois.shape[0] == 0:
-            return cls, reg
-        c, r = self.head(self.pool(features, flat_rois, frame, b))
-        return cls.index_put((frame, slot), c.to(cls.dtype)), reg.index_put((frame, slot), r.to(reg.dtype))
+    def head(self, pooled: PooledPoints) -> tuple[Tensor, Tensor]:
+        """cls logits (R,) and residuals (R, 7) from pooled points."""
+        return self.run_heads(self.encode_points(pooled))
 
-    def forward(self, rpn_output: RPNOutput, gt: GroundTruth | None = None) -> RefinerOutput:
-        cfg = self.config
-        props = rpn_output.proposals
-        for s in self.required_features:
-            if s.name not in rpn_output.features:
-                raise ValueError(f"rpn_output.features: expected maps {[f.name for f in self.required_features]}, "
-                                 f"missing {s.name!r}; offered {sorted(rpn_output.features)}")
-            ch = rpn_output.features[s.name].channels
-            if ch != s.channels:
-                raise ValueError(f"rpn_output.features[{s.name!r}]: expected {s.channels} channels, got {ch}")
-        rois, labels, valid, targets = prepare_rois(props, gt, cfg.num_classes, self.sampler, self.training)
-        cls, reg = self._refine(rpn_output.features, rois, valid)
-        boxes = torch.where(valid.unsqueeze(-1), decode_residuals(reg, rois), 0.0)
-        scores = torch.sigmoid(cls) * valid.to(cls.dtype)
-        losses: dict[str, Tensor] = {}
-        if targets is not None:
-            anchor = self.reg_layers[-1].weight.sum() * 0.0 + self.cls_layers[-1].weight.sum() * 0.0
-            losses = self.loss(cls, reg, targets, anchor=anchor)
-        return RefinerOutput(boxes=boxes, scores=scores, labels=torch.where(valid, labels, 0), valid=valid,
-                             losses=losses)
+    # -- RoiHead parts ---------------------------------------------------------------------------
+    def encode_rois(self, extracted: PooledPoints, rois: Tensor, labels: Tensor) -> Tensor:
+        return self.encode_points(extracted)
+
+    def run_heads(self, encoded: Tensor) -> tuple[Tensor, Tensor]:
+        return self.cls_layers(encoded).reshape(-1), self.reg_layers(encoded).reshape(-1, 7)
 
 
 def pointrcnn_head_from_openpcdet(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:

@@ -14,24 +14,20 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import (
-    FeatureSpec,
-    GroundTruth,
-    PointFeatures,
-    RefinerOutput,
-    RPNOutput,
-)
+from apro3d.box_ops.structures import FeatureSpec, GroundTruth, PointFeatures
 
 from .attention import ATTENTION_TYPES
 from .attention_module import AttentionModule
-from .box_coding import decode_residuals
-from .losses import RefinementLoss, RefinementLossConfig
+from .extractors import PointPoolExtractor
+from .heads import RefinementHeads
+from .losses import RefinementLossConfig
 from .multi_scale import SCHEMES, AllAtOnceScheme, SequentialScheme
 from .point_head import AuxiliaryPointHead, AuxiliaryPointHeadConfig
 from .point_rows import PointRows, dense_rows
-from .pooling import PooledPoints, pool_points
+from .pooling import PooledPoints
 from .position_encoding import POSITION_ENCODINGS, position_input_dim, position_mlp_terms
-from .target_sampler import RoiTargetConfig, RoiTargetSampler, prepare_rois
+from .roi_head import RoiHead
+from .target_sampler import RoiTargetConfig
 
 __all__ = ["PoolSource", "RoiFeatureEncoderConfig", "RoiFeatureEncoder"]
 
@@ -153,25 +149,23 @@ def distinct_rows(
     )
 
 
-class RoiFeatureEncoder(nn.Module):
-    """The RFE refiner; follows the ``Refiner`` protocol of ``apro3d.box_ops.structures``.
+class RoiFeatureEncoder(RoiHead):
+    """The RFE refiner (``RoiHead`` parts: ``PointPoolExtractor`` -> source projections, class
+    embedding and attention scheme -> ``RefinementHeads``); the ``Refiner`` protocol of
+    ``apro3d.box_ops.structures``.
 
-    ``forward(rpn_output, gt)``:
-
-    * eval (or no ``gt``): refines every valid proposal; ``RefinerOutput`` has the proposals' (B, K)
-      layout; with ``gt`` given in eval mode, the losses are computed on all valid proposals.
-    * training with ``gt``: ROIs are re-sampled per frame (``targets.rois_per_frame``, GT boxes
-      added to the candidates); ``RefinerOutput`` holds the (B, S) sampled ROIs, refined, and the
-      losses ``refine_cls``, ``refine_reg``, ``refine_corner`` and, with the auxiliary head on,
-      ``aux_cls``, ``aux_part``, ``aux_center``.
-
-    Boxes are decoded from the residuals in each ROI's canonical frame; score = sigmoid(logit);
-    label = the ROI's (0-based) label. ROIs are detached (the RPN gets no gradient through them).
+    ``forward(rpn_output, gt)`` is ``RoiHead``'s: eval (or no ``gt``) refines every valid proposal
+    in the proposals' (B, K) layout; training with ``gt`` re-samples the ROIs per frame
+    (``targets.rois_per_frame``, GT boxes added to the candidates) and returns the losses
+    ``refine_cls``, ``refine_reg``, ``refine_corner`` and, with the auxiliary head on, ``aux_cls``,
+    ``aux_part``, ``aux_center``.
     """
 
     def __init__(self, config: RoiFeatureEncoderConfig | None = None):
-        super().__init__()
-        self.config = cfg = config or RoiFeatureEncoderConfig()
+        cfg = config or RoiFeatureEncoderConfig()
+        super().__init__(cfg.num_classes, cfg.targets, cfg.loss)
+        self.config = cfg
+        self.extractor = PointPoolExtractor(cfg.sources, cfg.pool_extra_width, cfg.detach_pooled_features)
         d = cfg.attention_dim
         self.source_projections = nn.ModuleList(nn.Linear(s.channels, d, bias=False) for s in cfg.sources)
         self.class_embedding = nn.Embedding(cfg.num_classes, d)
@@ -185,13 +179,9 @@ class RoiFeatureEncoder(nn.Module):
             self.scheme = SequentialScheme(names, cfg.repetitions, cfg.max_drop_path, make_module)
         else:
             self.scheme = AllAtOnceScheme(names, cfg.depth, cfg.max_drop_path, make_module)
-        from .heads import RefinementHeads
-
         self.heads = RefinementHeads(d, cfg.shared_fc, cfg.cls_fc, cfg.reg_fc, cfg.dropout, code_size=7)
-        self.sampler = RoiTargetSampler(cfg.targets)
-        self.loss = RefinementLoss(cfg.loss)
         self.auxiliary = AuxiliaryPointHead(cfg.auxiliary) if cfg.auxiliary is not None else None
-        self.required_features: list[FeatureSpec] = [FeatureSpec(s.name, s.channels) for s in cfg.sources]
+        self.required_features: list[FeatureSpec] = list(self.extractor.required_features)
         if self.auxiliary is not None:
             have = {s.name: s.channels for s in cfg.sources}
             for spec in self.auxiliary.required_features:
@@ -247,64 +237,15 @@ class RoiFeatureEncoder(nn.Module):
     def pool(
         self, features: dict[str, PointFeatures], rois: Tensor, roi_frame: Tensor, batch_size: int
     ) -> dict[str, PooledPoints]:
-        cfg = self.config
-        return {
-            s.name: pool_points(
-                features[s.name],
-                rois,
-                roi_frame,
-                s.num_points,
-                cfg.pool_extra_width,
-                batch_size,
-                shuffle=self.training,
-                detach=cfg.detach_pooled_features,
-            )
-            for s in cfg.sources
-        }
+        """The extractor: every source's pooled points of R ROIs (R, 7) of frames ``roi_frame``."""
+        return self.extractor(features, rois, roi_frame, batch_size)
 
-    def _refine(self, features, rois: Tensor, labels: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-        """cls logits (B, K) and residuals (B, K, 7) of the valid ROIs (zeros elsewhere)."""
-        b, k = valid.shape
-        frame, slot = valid.nonzero(as_tuple=True)
-        flat_rois = rois[frame, slot, :7]
-        cls = rois.new_zeros((b, k))
-        reg = rois.new_zeros((b, k, 7))
-        if flat_rois.shape[0] == 0:
-            return cls, reg
-        pooled = self.pool(features, flat_rois, frame, b)
-        roi_feat = self.encode(pooled, flat_rois[:, 3:6], labels[frame, slot])
-        c, r = self.heads(roi_feat)
-        cls = cls.index_put((frame, slot), c)
-        reg = reg.index_put((frame, slot), r)
-        return cls, reg
+    # -- RoiHead parts ---------------------------------------------------------------------------
+    def encode_rois(self, extracted: dict[str, PooledPoints], rois: Tensor, labels: Tensor) -> Tensor:
+        return self.encode(extracted, rois[:, 3:6], labels)
 
-    def forward(self, rpn_output: RPNOutput, gt: GroundTruth | None = None) -> RefinerOutput:
-        cfg = self.config
-        props = rpn_output.proposals
-        missing = [s.name for s in self.required_features if s.name not in rpn_output.features]
-        if missing:
-            raise ValueError(
-                f"rpn_output.features: expected maps {[s.name for s in self.required_features]}, "
-                f"missing {missing}; offered {sorted(rpn_output.features)}"
-            )
-        for s in self.required_features:
-            ch = rpn_output.features[s.name].channels
-            if ch != s.channels:
-                raise ValueError(f"rpn_output.features[{s.name!r}]: expected {s.channels} channels, got {ch}")
-        rois, labels, valid, targets = prepare_rois(props, gt, cfg.num_classes, self.sampler, self.training)
-        cls, reg = self._refine(rpn_output.features, rois, labels, valid)
-        boxes = torch.where(valid.unsqueeze(-1), decode_residuals(reg, rois), 0.0)
-        scores = torch.sigmoid(cls) * valid.to(cls.dtype)
-        losses: dict[str, Tensor] = {}
-        if targets is not None:
-            losses.update(self.loss(cls, reg, targets, anchor=self._anchor_zero()))
-            if self.auxiliary is not None:
-                losses.update(self.auxiliary(rpn_output.features, gt))
-        return RefinerOutput(
-            boxes=boxes, scores=scores, labels=torch.where(valid, labels, 0), valid=valid, losses=losses
-        )
+    def run_heads(self, encoded: Tensor) -> tuple[Tensor, Tensor]:
+        return self.heads(encoded)
 
-    def _anchor_zero(self) -> Tensor:
-        """A zero attached to the parameters, so that a batch without any ROI still yields losses
-        autograd can go through."""
-        return self.class_embedding.weight.sum() * 0.0
+    def auxiliary_losses(self, features, gt: GroundTruth) -> dict[str, Tensor]:
+        return self.auxiliary(features, gt) if self.auxiliary is not None else {}

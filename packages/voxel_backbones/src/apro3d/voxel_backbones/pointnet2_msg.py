@@ -8,19 +8,20 @@ carry the features back to every input point by inverse-distance interpolation f
 nearest points of the coarser level, concatenated with the finer level's own features (the skip),
 through another shared MLP. The output has ``fp_mlps[0][-1]`` (128) channels per input point.
 
-The point operators (FPS, ball query, grouping, three-NN, interpolation) are
-``apro3d.box_ops.point_ops`` (numba kernels on CPU and CUDA). Submodule names and layer indices are
+The SA and FP levels are the shared modules of ``apro3d.box_ops.pointnet`` (PointRCNN's refinement
+head builds on them too); their point operators (FPS, ball query, grouping, three-NN,
+interpolation) are ``apro3d.box_ops.point_ops`` (numba kernels on CPU and CUDA). Submodule names and layer indices are
 OpenPCDet's (``SA_modules.{k}.mlps.{s}.{i}``, ``FP_modules.{k}.mlp.{i}``), so its state-dict keys and
 shapes load unchanged.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
-import torch
 from torch import Tensor, nn
+
+from apro3d.box_ops.pointnet import FeaturePropagation, SetAbstraction, SharedMLP
 
 __all__ = ["PointNet2MSGConfig", "PointNet2MSG", "SetAbstractionMSG", "FeaturePropagation", "shared_mlp"]
 
@@ -77,70 +78,9 @@ class PointNet2MSGConfig:
         return self.fp_mlps[0][-1]
 
 
-def shared_mlp(channels: Sequence[int]) -> nn.Sequential:
-    """1x1 Conv2d (no bias) + BatchNorm2d + ReLU per layer; indices 0, 1, 2, 3, ... as OpenPCDet's."""
-    layers: list[nn.Module] = []
-    for c_in, c_out in zip(channels[:-1], channels[1:], strict=True):
-        layers += [nn.Conv2d(c_in, c_out, kernel_size=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU()]
-    return nn.Sequential(*layers)
-
-
-class SetAbstractionMSG(nn.Module):
-    """One multi-scale SA level: ``(xyz (B, N, 3), features (B, C, N) | None) -> (new_xyz (B, S, 3),
-    new_features (B, sum of the scales' last widths, S))``."""
-
-    def __init__(self, npoint: int, radii: Sequence[float], nsamples: Sequence[int],
-                 mlps: Sequence[Sequence[int]], in_channels: int, use_xyz: bool = True) -> None:
-        super().__init__()
-        self.npoint = int(npoint)
-        self.radii = tuple(float(r) for r in radii)
-        self.nsamples = tuple(int(s) for s in nsamples)
-        self.use_xyz = use_xyz
-        c_in = in_channels + (3 if use_xyz else 0)
-        if c_in < 1:
-            raise ValueError("in_channels: 0 input features need use_xyz=True")
-        self.mlps = nn.ModuleList(shared_mlp([c_in, *m]) for m in mlps)
-        self.out_channels = sum(m[-1] for m in mlps)
-
-    def forward(self, xyz: Tensor, features: Tensor | None) -> tuple[Tensor, Tensor]:
-        from apro3d.box_ops.point_ops import ball_query, farthest_point_sample, group_points
-
-        b, n, _ = xyz.shape
-        if n < self.npoint:
-            raise ValueError(f"xyz: expected at least npoint={self.npoint} points per frame, got {n}")
-        centre_idx = farthest_point_sample(xyz.detach(), self.npoint)  # (B, S)
-        new_xyz = torch.gather(xyz, 1, centre_idx.unsqueeze(-1).expand(-1, -1, 3))
-        xyz_t = xyz.transpose(1, 2).contiguous()
-        outs = []
-        for radius, nsample, mlp in zip(self.radii, self.nsamples, self.mlps, strict=True):
-            idx, _ = ball_query(xyz.detach(), new_xyz.detach(), radius, nsample)  # centres are inputs: count >= 1
-            grouped = [group_points(xyz_t, idx) - new_xyz.transpose(1, 2).unsqueeze(-1)] if self.use_xyz else []
-            if features is not None:
-                grouped.append(group_points(features, idx))
-            x = mlp(torch.cat(grouped, dim=1))  # (B, C', S, K)
-            outs.append(x.max(dim=3).values)
-        return new_xyz, torch.cat(outs, dim=1)
-
-
-class FeaturePropagation(nn.Module):
-    """``(unknown (B, n, 3), known (B, m, 3), unknown_feats (B, C1, n) | None, known_feats (B, C2, m))
-    -> (B, channels[-1], n)``: inverse-distance weights of the 3 nearest known points (1 / (d + 1e-8),
-    normalised), interpolated features concatenated before the skip features, then the shared MLP."""
-
-    def __init__(self, channels: Sequence[int]) -> None:
-        super().__init__()
-        self.mlp = shared_mlp(channels)
-
-    def forward(self, unknown: Tensor, known: Tensor, unknown_feats: Tensor | None, known_feats: Tensor) -> Tensor:
-        from apro3d.box_ops.point_ops import three_interpolate, three_nn
-
-        dist, idx = three_nn(unknown.detach(), known.detach())
-        recip = 1.0 / (dist + 1e-8)
-        weight = recip / recip.sum(dim=2, keepdim=True)
-        x = three_interpolate(known_feats, idx, weight)
-        if unknown_feats is not None:
-            x = torch.cat([x, unknown_feats], dim=1)
-        return self.mlp(x.unsqueeze(-1)).squeeze(-1)
+#: the shared PointNet++ modules (``apro3d.box_ops.pointnet``), by the names this module always had
+shared_mlp = SharedMLP
+SetAbstractionMSG = SetAbstraction
 
 
 class PointNet2MSG(nn.Module):
