@@ -115,6 +115,17 @@ def test_feature_specs_fail_with_what_was_offered():
 def test_protocols_are_structural():
     class DummyRPN:
         feature_channels = {"x_conv4": 64}
+        config = None
+
+        def __call__(self, points, batch_size, gt=None):
+            raise NotImplementedError
+
+        def predict(self, points, batch_size):
+            raise NotImplementedError
+
+    class NoPredict:
+        feature_channels = {"x_conv4": 64}
+        config = None
 
         def __call__(self, points, batch_size, gt=None):
             raise NotImplementedError
@@ -126,6 +137,7 @@ def test_protocols_are_structural():
             raise NotImplementedError
 
     assert isinstance(DummyRPN(), RPN) and not isinstance(DummyRPN(), Refiner)
+    assert not isinstance(NoPredict(), RPN)  # predict is part of the contract
     assert isinstance(DummyRefiner(), Refiner)
 
 
@@ -139,3 +151,17 @@ def test_mismatched_devices_are_named():
     pf["batch_index"] = pf["batch_index"].to("meta")
     with pytest.raises(ValueError, match=r"PointFeatures\.batch_index: expected device cpu like xyz"):
         PointFeatures(**pf)
+
+
+def test_eval_mode_restores_each_submodule_and_survives_errors():
+    from apro3d.box_ops.structures import eval_mode
+
+    model = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Dropout(0.5), torch.nn.BatchNorm1d(2))
+    model.train()
+    model[2].eval()  # a frozen BN inside a training model keeps its mode
+    with eval_mode(model) as m:
+        assert m is model and not any(x.training for x in model.modules())
+    assert [x.training for x in model.modules()] == [True, True, True, False]
+    with pytest.raises(RuntimeError, match="boom"), eval_mode(model):
+        raise RuntimeError("boom")
+    assert [x.training for x in model.modules()] == [True, True, True, False]

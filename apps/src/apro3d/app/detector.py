@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,10 +13,9 @@ from torch import nn
 
 from apro3d.box_ops.structures import Detections
 
-from .architectures import get_architecture
 from .checkpoint import load_checkpoint
 from .config import build, to_dict
-from .experiment import AppConfig, build_model
+from .experiment import AppConfig, build_model, load_config
 
 __all__ = ["FrameDetections", "Detector"]
 
@@ -54,9 +54,17 @@ class Detector:
         return self.config.model.architecture
 
     @classmethod
-    def from_config(cls, config: AppConfig) -> Detector:
-        """An untrained detector."""
-        return cls(config)
+    def from_config(cls, config: AppConfig | str | os.PathLike, overrides: Sequence[str] = ()) -> Detector:
+        """An untrained detector from a loaded ``AppConfig`` or a YAML config path (its ``_base_``
+        chain resolved, ``key=value`` ``overrides`` applied, as ``apro3d train`` reads it)."""
+        if isinstance(config, AppConfig):
+            if overrides:
+                raise ValueError("overrides: expected none with a loaded AppConfig (apply them with "
+                                 f"dataclasses.replace), got {list(overrides)}")
+            return cls(config)
+        if isinstance(config, (str, os.PathLike)):
+            return cls(load_config(config, overrides))
+        raise ValueError(f"config: expected an AppConfig or a YAML path, got {type(config).__name__}")
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, architecture: str | None = None) -> Detector:
@@ -87,11 +95,7 @@ class Detector:
     def predict_points(self, points: torch.Tensor, batch_size: int) -> list[FrameDetections]:
         """``points`` (N, 1 + F) with the frame index in column 0 -> detections per frame."""
         self.model.eval()
-        if get_architecture(self.architecture).one_stage is not None:
-            dets = self.model(points, batch_size).detections
-        else:
-            dets = self.model.predict(points, batch_size)
-        return [self._to_frame_detections(d) for d in dets]
+        return [self._to_frame_detections(d) for d in self.model.predict(points, batch_size)]
 
     @torch.no_grad()
     def predict_first_stage(self, points: torch.Tensor, batch_size: int) -> list[FrameDetections]:

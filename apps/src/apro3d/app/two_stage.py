@@ -20,6 +20,7 @@ from apro3d.box_ops.structures import (
     RefinerOutput,
     RPNOutput,
     check_feature_specs,
+    eval_mode,
 )
 from apro3d.roi_refiners.postprocess import PostProcessConfig, select_detections
 
@@ -64,10 +65,6 @@ class TwoStageDetector(nn.Module):
     @torch.no_grad()
     def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
         """Per-frame detections in eval mode (restores the previous train/eval mode afterwards)."""
-        was_training = self.training
-        self.eval()
-        try:
+        with eval_mode(self):
             out = self(points, batch_size)
-        finally:
-            self.train(was_training)
         return select_detections(out.refined, self.post_processing)

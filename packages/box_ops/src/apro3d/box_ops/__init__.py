@@ -30,6 +30,8 @@ _EXPORTS = {
     # suppression
     "nms_bev": "nms",
     "multiclass_nms": "nms",
+    "PostProcessConfig": "nms",
+    "select_detections": "nms",
     # points
     "points_in_boxes": "points",
     "points_in_boxes_mask": "points",

@@ -13,6 +13,7 @@ pairs); on CUDA an OpenPCDet-style overlap bitmask is built and reduced on the d
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -201,3 +202,52 @@ def _check_score_threshold(value: Any) -> float:
     if not np.isfinite(float(value)):
         raise ValueError(f"score_threshold: expected None or a finite float, got {value!r}")
     return float(value)
+
+
+# ------------------------------------------------------------------------------------------------
+# detections from scored boxes: the one post-processing of every stage
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PostProcessConfig:
+    """How scored boxes become detections (``select_detections``). Defaults: the official APRO3D-Net
+    ``swh_kitti.yaml`` POST_PROCESSING."""
+
+    score_threshold: float = 0.1
+    nms_iou: float = 0.1
+    max_before_nms: int = 4096
+    max_detections: int = 500
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.score_threshold <= 1.0:
+            raise ValueError(f"score_threshold: expected a value in [0, 1], got {self.score_threshold}")
+        if not 0.0 < self.nms_iou <= 1.0:
+            raise ValueError(f"nms_iou: expected a value in (0, 1], got {self.nms_iou}")
+        if self.max_before_nms < 1 or self.max_detections < 1:
+            raise ValueError(
+                f"max_before_nms, max_detections: expected >= 1, got "
+                f"{self.max_before_nms}, {self.max_detections}"
+            )
+
+
+def select_detections(boxes: Any, scores: Any, labels: Any, valid: Any = None,
+                      config: PostProcessConfig | None = None) -> list:
+    """One ``structures.Detections`` per frame from torch tensors ``boxes`` (B, N, 7+), ``scores``
+    (B, N), ``labels`` (B, N) and optionally ``valid`` (B, N) bool: the (valid) boxes scoring at least
+    ``score_threshold``, the top ``max_before_nms`` by score, class-agnostic ``nms_bev`` at ``nms_iou``,
+    at most ``max_detections`` kept, by decreasing score (ties: lower index first)."""
+    from .structures import Detections
+
+    cfg = config or PostProcessConfig()
+    result = []
+    for b in range(boxes.shape[0]):
+        keep = scores[b] >= cfg.score_threshold
+        if valid is not None:
+            keep = valid[b] & keep
+        bx, sc, lb = boxes[b][keep], scores[b][keep], labels[b][keep]
+        if bx.shape[0]:
+            kept = nms_bev(bx.detach(), sc.detach(), cfg.nms_iou, pre_max_size=cfg.max_before_nms,
+                           post_max_size=cfg.max_detections)
+            bx, sc, lb = bx[kept], sc[kept], lb[kept]
+        result.append(Detections(boxes=bx, scores=sc, labels=lb))
+    return result

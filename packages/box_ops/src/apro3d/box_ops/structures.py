@@ -33,6 +33,10 @@ __all__ = [
     "Detections",
     "FeatureSpec",
     "check_feature_specs",
+    "RPNConfig",
+    "RPN",
+    "Refiner",
+    "eval_mode",
 ]
 
 
@@ -189,18 +193,40 @@ from typing import Protocol, runtime_checkable  # noqa: E402
 
 
 @runtime_checkable
+class RPNConfig(Protocol):
+    """What every RPN's configuration offers the app (a two-stage detector reads these, never the
+    RPN-specific fields)."""
+
+    @property
+    def class_names(self) -> tuple[str, ...]: ...  # the labels' names, label i = class_names[i]
+
+    @property
+    def point_cloud_range(self) -> tuple[float, ...]: ...  # (x0, y0, z0, x1, y1, z1) metres
+
+    @property
+    def num_point_features(self) -> int: ...  # F of the points (x, y, z and the rest)
+
+    @property
+    def box_size(self) -> int: ...  # box columns: 7, or 9 with velocity
+
+
+@runtime_checkable
 class RPN(Protocol):
     """A region proposal network.
 
     ``points``: (N, 1 + F) float, column 0 the frame index in [0, batch_size), then x, y, z, features.
     With ``gt`` given (training), ``RPNOutput.losses`` holds the RPN's own losses; proposals follow
-    the module's train/eval NMS settings according to ``self.training``.
+    the module's train/eval NMS settings according to ``self.training``. ``predict`` is the RPN alone
+    as a detector: eval mode (``eval_mode``), no gradient, its own post-processing.
     """
 
     #: names -> channel counts of the ``PointFeatures`` maps this RPN offers in ``RPNOutput.features``
     feature_channels: Mapping[str, int]
+    config: RPNConfig
 
     def __call__(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> RPNOutput: ...
+
+    def predict(self, points: Tensor, batch_size: int) -> list[Detections]: ...
 
 
 @runtime_checkable
@@ -212,3 +238,24 @@ class Refiner(Protocol):
     required_features: list[FeatureSpec]
 
     def __call__(self, rpn_output: RPNOutput, gt: GroundTruth | None = None) -> RefinerOutput: ...
+
+
+# --------------------------------------------------------------------------------------------
+# running a module in eval mode
+# --------------------------------------------------------------------------------------------
+
+from collections.abc import Iterator  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
+
+
+@contextmanager
+def eval_mode(module: torch.nn.Module) -> Iterator[torch.nn.Module]:
+    """``with eval_mode(model): ...`` runs ``model`` in eval mode and gives every submodule back the
+    train/eval mode it had, also when the body raises."""
+    modes = [(m, m.training) for m in module.modules()]
+    module.eval()
+    try:
+        yield module
+    finally:
+        for m, training in modes:
+            m.training = training

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import Detections, GroundTruth, PointFeatures, RPNOutput
+from apro3d.box_ops.structures import Detections, GroundTruth, PointFeatures, RPNOutput, eval_mode
 
 from .anchor_head import AnchorHead, AnchorHeadConfig, HeadPredictions
 from .base_bev_backbone import BaseBEVBackbone, BEVBackboneConfig
@@ -167,12 +167,12 @@ class PartA2RPN(nn.Module):
     def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
         """The RPN alone as a detector: dense predictions through ``config.post_processing`` (score
         threshold + NMS), in eval mode (the previous mode is restored)."""
-        was_training = self.training
-        self.eval()
-        try:
+        with eval_mode(self):
             out = self.run(points, batch_size)
-        finally:
-            self.train(was_training)
+        return self.detections(out)
+
+    def detections(self, out) -> list[Detections]:
+        """A forward's dense boxes through ``config.post_processing`` (score threshold + NMS)."""
         return DetectionPostProcessor(self.config.post_processing)(out.boxes, out.predictions.cls_logits)
 
     def load_openpcdet(self, state_dict: Mapping[str, Tensor]) -> None:

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import Detections, GroundTruth, PointFeatures, RPNOutput
+from apro3d.box_ops.structures import Detections, GroundTruth, PointFeatures, RPNOutput, eval_mode
 
 from .point_head_box import PointHeadBox, PointHeadBoxConfig
 from .pointnet2_msg import PointNet2MSG, PointNet2MSGConfig
@@ -229,12 +229,12 @@ class PointRCNNRPN(nn.Module):
     def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
         """The RPN alone as a detector: score threshold + NMS of the per-point boxes, eval mode
         (restores the previous mode afterwards)."""
-        was_training = self.training
-        self.eval()
-        try:
+        with eval_mode(self):
             out = self.run(points, batch_size)
-        finally:
-            self.train(was_training)
+        return self.detections(out)
+
+    def detections(self, out) -> list[Detections]:
+        """A forward's dense boxes through ``config.post_processing`` (score threshold + NMS)."""
         return DetectionPostProcessor(self.config.post_processing)(out.boxes, out.cls_logits)
 
 

@@ -1,4 +1,10 @@
-"""Single-stage SECOND detections: score threshold, then class-agnostic BEV NMS (OpenPCDet's settings)."""
+"""An RPN's own detections (the RPN alone as a detector): score threshold, then class-agnostic BEV NMS.
+
+``PostProcessConfig`` keeps the RPN configs' YAML form (``nms: {pre_max_size, post_max_size,
+iou_threshold}``, OpenPCDet's); ``.selection`` is the same settings as the one selection config,
+``apro3d.box_ops.nms.PostProcessConfig``, which ``DetectionPostProcessor`` runs through
+``apro3d.box_ops.select_detections`` like the refiners' post-processing.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from apro3d.box_ops.nms import PostProcessConfig as SelectionConfig
 from apro3d.box_ops.structures import Detections
 
 from .proposal_layer import NMSConfig
@@ -25,28 +32,25 @@ class PostProcessConfig:
     def __post_init__(self) -> None:
         if not (0.0 <= float(self.score_threshold) < 1.0):
             raise ValueError(f"score_threshold: expected a number in [0, 1), got {self.score_threshold!r}")
+        self.selection  # noqa: B018 - the same checks as every stage's selection
+
+    @property
+    def selection(self) -> SelectionConfig:
+        """The same settings as the one ``apro3d.box_ops.nms.PostProcessConfig`` all stages select with."""
+        return SelectionConfig(score_threshold=float(self.score_threshold), nms_iou=float(self.nms.iou_threshold),
+                               max_before_nms=int(self.nms.pre_max_size), max_detections=int(self.nms.post_max_size))
 
 
 class DetectionPostProcessor:
-    """``boxes`` (B, N, 7+) and ``cls_logits`` (B, N, C) -> one ``Detections`` per frame, best first."""
+    """``boxes`` (B, N, 7+) and ``cls_logits`` (B, N, C) -> one ``Detections`` per frame, best first:
+    the best class's probability and label of each box through ``apro3d.box_ops.select_detections``."""
 
     def __init__(self, config: PostProcessConfig) -> None:
         self.config = config
 
     @torch.no_grad()
     def __call__(self, boxes: Tensor, cls_logits: Tensor) -> list[Detections]:
-        from apro3d.box_ops import nms_bev
+        from apro3d.box_ops.nms import select_detections
 
-        c = self.config
-        out = []
-        scores_all, labels_all = torch.sigmoid(cls_logits).max(dim=-1)
-        for i in range(boxes.shape[0]):
-            keep_mask = scores_all[i] >= c.score_threshold
-            idx = torch.nonzero(keep_mask).squeeze(1)
-            cand_boxes = boxes[i, idx].detach()
-            cand_scores = scores_all[i, idx]
-            keep = nms_bev(cand_boxes, cand_scores, c.nms.iou_threshold, pre_max_size=c.nms.pre_max_size,
-                           post_max_size=c.nms.post_max_size)
-            out.append(Detections(boxes=cand_boxes[keep], scores=cand_scores[keep],
-                                  labels=labels_all[i, idx[keep]]))
-        return out
+        scores, labels = torch.sigmoid(cls_logits).max(dim=-1)
+        return select_detections(boxes.detach(), scores, labels, None, self.config.selection)

@@ -8,7 +8,6 @@ from torch import Tensor, nn
 
 from apro3d.box_ops.structures import Detections, GroundTruth
 
-from .post_processing import DetectionPostProcessor
 from .second import SECONDRPN, SECONDConfig
 
 __all__ = ["SECONDOutput", "SECONDDetector"]
@@ -30,13 +29,16 @@ class SECONDDetector(nn.Module):
         super().__init__()
         self.config = config
         self.rpn = SECONDRPN(config)
-        self.post_processor = DetectionPostProcessor(config.post_processing)
 
     def forward(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> SECONDOutput:
         out = self.rpn.run(points, batch_size)
         losses = self.rpn.losses(out, gt, batch_size) if gt is not None else {}
-        detections = None if self.training else self.post_processor(out.boxes, out.predictions.cls_logits)
+        detections = None if self.training else self.rpn.detections(out)
         return SECONDOutput(detections=detections, losses=losses)
+
+    def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
+        """Per-frame detections in eval mode: ``SECONDRPN.predict``, the one copy of it."""
+        return self.rpn.predict(points, batch_size)
 
     def load_openpcdet(self, state_dict, *, skip_prefixes: tuple[str, ...] = ()) -> None:
         """Load an OpenPCDet SECOND checkpoint's ``model_state`` (strict; see ``convert``)."""
