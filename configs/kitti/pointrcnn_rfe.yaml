@@ -3,78 +3,13 @@
 # ROI); the RFE itself as configs/kitti/apro3d.yaml. Its auxiliary point head is off: PointRCNN's own point head
 # already supervises foreground segmentation on exactly these features (the auxiliary head was designed to add
 # that supervision to SECOND's sparse maps). Recipe as pointrcnn.yaml.
-data:
-  kind: kitti
-  root: data/kitti
-  classes: [Car, Pedestrian, Cyclist]
-  train_split: train
-  val_split: val
-  fov_only: true
-  image_shapes: null
-  augment:
-    gt_sampling: {Car: 20, Pedestrian: 15, Cyclist: 15}  # kitti_dataset.yaml, topped up
-    gt_min_points: 5
-    gt_limit_whole_scene: true
-    gt_drop_difficulties: [-1]
-    shuffle_points: true
-    flip_x: true
-    rotation: [-0.78539816, 0.78539816]
-    scaling: [0.95, 1.05]
+# Everything but the refiner is pointrcnn.yaml's (its RPN section included): the refiner section
+# replaces that recipe's head whole (_delete_: true).
+_base_: pointrcnn.yaml
 model:
   architecture: pointrcnn_rfe
-  rpn:
-    class_names: [Car, Pedestrian, Cyclist]
-    point_cloud_range: [0.0, -40.0, -3.0, 70.4, 40.0, 1.0]
-    num_point_features: 4
-    sampling: {num_points_train: 16384, num_points_test: 16384, near_depth: 40.0, eval_seed: 0}
-    backbone:
-      npoints: [4096, 1024, 256, 64]
-      radii:
-      - [0.1, 0.5]
-      - [0.5, 1.0]
-      - [1.0, 2.0]
-      - [2.0, 4.0]
-      nsamples:
-      - [16, 32]
-      - [16, 32]
-      - [16, 32]
-      - [16, 32]
-      mlps:
-      - - [16, 16, 32]
-        - [32, 32, 64]
-      - - [64, 64, 128]
-        - [64, 96, 128]
-      - - [128, 196, 256]
-        - [128, 196, 256]
-      - - [256, 256, 512]
-        - [256, 384, 512]
-      fp_mlps:
-      - [128, 128]
-      - [256, 256]
-      - [512, 512]
-      - [512, 512]
-      use_xyz: true
-    head:
-      mean_sizes:
-      - [3.9, 1.6, 1.56]
-      - [0.8, 0.6, 1.73]
-      - [1.76, 0.6, 1.73]
-      cls_fc: [256, 256]
-      reg_fc: [256, 256]
-      gt_extra_width: [0.2, 0.2, 0.2]
-      focal_alpha: 0.25
-      focal_gamma: 2.0
-      smooth_l1_beta: 0.1111111111111111
-      code_weights: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
-      cls_weight: 1.0
-      box_weight: 1.0
-    proposals:
-      train: {pre_max_size: 9000, post_max_size: 512, iou_threshold: 0.8}
-      test: {pre_max_size: 9000, post_max_size: 100, iou_threshold: 0.85}
-    post_processing:
-      score_threshold: 0.1
-      nms: {pre_max_size: 4096, post_max_size: 500, iou_threshold: 0.1}
   refiner:
+    _delete_: true
     num_classes: 3
     sources:
     - {name: point_features, channels: 128, num_points: 256}
@@ -103,14 +38,3 @@ model:
       smooth_l1_beta: 0.1111111111111111
       corner_loss: true
     auxiliary: null
-  refined_post_processing: {score_threshold: 0.1, nms_iou: 0.1, max_before_nms: 4096, max_detections: 500}
-train: {epochs: 80, batch_size: 16, seed: 0, max_minutes: null, max_steps: null, log_every: 10, tensorboard: false,
-  progress: true}
-optim:
-  lr: 0.01
-  weight_decay: 0.01
-  momentums: [0.95, 0.85]
-  pct_start: 0.4
-  div_factor: 10.0
-  final_div_factor: 10000.0
-  grad_norm_clip: 10.0

@@ -2,7 +2,8 @@
 
 - A YAML file may name one ``_base_`` file (relative to itself), which may name its own, and so on
   (at most ``MAX_BASE_DEPTH`` levels; a cycle is an error naming the chain). Mappings merge
-  recursively, every other value (lists included) replaces. Chains keep ablation grids readable: a
+  recursively, every other value (lists included) replaces; a mapping with ``_delete_: true``
+  replaces its base's mapping whole (so ``*_rfe.yaml`` inherits a recipe's RPN and swaps its refiner). Chains keep ablation grids readable: a
   file per axis value inherits the recipe, which inherits the dataset's base config.
 - ``--set key.sub=value`` overrides parse ``value`` as YAML (so ``3``, ``0.5``, ``[1, 2]``, ``true``
   get their types) and must name an existing key.
@@ -77,12 +78,28 @@ def _read(path: Path) -> dict[str, Any]:
     return data
 
 
-def merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
-    """Recursive merge: mappings merge, everything else (lists included) replaces."""
+#: a mapping holding ``_delete_: true`` replaces the base's mapping instead of merging into it
+DELETE_KEY = "_delete_"
+
+
+def merge(base: Mapping[str, Any], override: Mapping[str, Any], _path: str = "") -> dict[str, Any]:
+    """Recursive merge: mappings merge, everything else (lists included) replaces. A mapping of
+    ``override`` with ``_delete_: true`` replaces the base's value whole (mmengine's rule), so a file
+    can drop keys its base has; ``_delete_: false`` merges as usual. ``_delete_`` never survives."""
     out = dict(base)
     for key, value in override.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
-            out[key] = merge(out[key], value)
+        path = f"{_path}.{key}" if _path else str(key)
+        replace = False
+        if isinstance(value, Mapping) and DELETE_KEY in value:
+            flag = value[DELETE_KEY]
+            if not isinstance(flag, bool):
+                raise ConfigError(f"{path}.{DELETE_KEY}: expected true or false, got {flag!r}")
+            replace = flag
+            value = {k: v for k, v in value.items() if k != DELETE_KEY}
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping) and not replace:
+            out[key] = merge(out[key], value, path)
+        elif isinstance(value, Mapping):
+            out[key] = merge({}, value, path)
         else:
             out[key] = value
     return out
