@@ -165,3 +165,23 @@ def test_eval_mode_restores_each_submodule_and_survives_errors():
     with pytest.raises(RuntimeError, match="boom"), eval_mode(model):
         raise RuntimeError("boom")
     assert [x.training for x in model.modules()] == [True, True, True, False]
+
+
+def test_point_batch_is_typed_and_round_trips_the_packed_layout():
+    from apro3d.box_ops.structures import PointBatch, packed_points
+
+    pts = torch.tensor([[0.0, 1.0, 2.0, 3.0, 0.5], [1.0, 4.0, 5.0, 6.0, 0.1], [1.0, 7.0, 8.0, 9.0, 0.2]])
+    pb = PointBatch.from_packed(pts, 2)
+    assert pb.batch_index.tolist() == [0, 1, 1] and pb.batch_index.dtype == torch.int64
+    assert pb.num_point_features == 4 and torch.equal(pb.packed(), pts)
+    assert packed_points(pb, None)[1] == 2 and packed_points(pts, 2)[0] is pts
+    with pytest.raises(ValueError, match=r"points\[:, 0\]: expected whole frame numbers"):
+        PointBatch.from_packed(pts + torch.tensor([0.5, 0, 0, 0, 0]), 2)
+    with pytest.raises(ValueError, match=r"batch_index: expected frame indices in \[0, 1\), got range \[0, 1\]"):
+        PointBatch.from_packed(pts, 1)
+    with pytest.raises(ValueError, match=r"PointBatch.batch_index: expected an int64 \(3,\) tensor"):
+        PointBatch(pts[:, 1:], pts[:, 0], 2)
+    with pytest.raises(ValueError, match="PointBatch.batch_size: expected a positive int, got True"):
+        PointBatch(pts[:, 1:], pts[:, 0].long(), True)
+    with pytest.raises(ValueError, match=r"PointBatch.points: expected a float \(N, >=3\) tensor"):
+        PointBatch(pts[:, 1:3], pts[:, 0].long(), 2)

@@ -26,6 +26,28 @@ class RPNContract:
     def make_batch(self):
         raise NotImplementedError
 
+    def test_typed_point_batch_equals_the_packed_points(self):
+        from apro3d.box_ops.structures import PointBatch
+
+        points, b, gt = self.make_batch()
+        typed = PointBatch.from_packed(points, b)
+        assert typed.batch_index.dtype == torch.int64 and torch.equal(typed.packed(), points)
+        for train in (False, True):
+            rpn = self.make_rpn().train(train)
+            torch.manual_seed(3)
+            a = rpn(points, b, gt if train else None)
+            torch.manual_seed(3)
+            z = rpn(typed, gt=gt if train else None)
+            assert torch.equal(a.proposals.boxes, z.proposals.boxes)
+            assert torch.equal(a.proposals.valid, z.proposals.valid)
+            assert a.losses.keys() == z.losses.keys() and all(torch.equal(a.losses[k], z.losses[k]) for k in a.losses)
+        dets = self.make_rpn().predict(typed)
+        assert len(dets) == b
+        with pytest.raises(ValueError, match="batch_size: expected None or the PointBatch's 2, got 3"):
+            self.make_rpn()(typed, 3)
+        with pytest.raises(ValueError, match="batch_size: expected the number of frames"):
+            self.make_rpn()(points)
+
     def test_is_an_rpn_with_declared_features(self):
         rpn = self.make_rpn().eval()
         assert isinstance(rpn, RPN)

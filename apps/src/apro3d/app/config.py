@@ -3,8 +3,9 @@
 - A YAML file may name one ``_base_`` file (relative to itself), which may name its own, and so on
   (at most ``MAX_BASE_DEPTH`` levels; a cycle is an error naming the chain). Mappings merge
   recursively, every other value (lists included) replaces; a mapping with ``_delete_: true``
-  replaces its base's mapping whole (so ``*_rfe.yaml`` inherits a recipe's RPN and swaps its refiner). Chains keep ablation grids readable: a
-  file per axis value inherits the recipe, which inherits the dataset's base config.
+  replaces its base's mapping whole (so ``*_rfe.yaml`` inherits a recipe's RPN and swaps its
+  refiner). Chains keep ablation grids readable: a file per axis value inherits the recipe, which
+  inherits the dataset's base config.
 - ``--set key.sub=value`` overrides parse ``value`` as YAML (so ``3``, ``0.5``, ``[1, 2]``, ``true``
   get their types) and must name an existing key.
 - ``build(cls, data)`` turns the merged mapping into the frozen dataclass ``cls``: unknown keys,

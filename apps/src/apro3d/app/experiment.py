@@ -179,8 +179,7 @@ def build_model(cfg: ModelConfig) -> nn.Module:
 
 def model_loss(model: nn.Module, batch) -> dict[str, Tensor]:
     """The training losses of either architecture for a ``FrameBatch``."""
-    points, gt = batch.points_with_batch_index(), batch.ground_truth()
-    out = model(points, batch.batch_size, gt)
+    out = model(batch.point_batch(), gt=batch.ground_truth())
     if not out.losses:
         raise RuntimeError("the model returned no losses in training mode")
     return dict(out.losses)

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from apro3d.box_ops.structures import (
     Detections,
     GroundTruth,
+    PointBatch,
     RefinerOutput,
     RPNOutput,
     check_feature_specs,
@@ -51,8 +52,10 @@ class TwoStageDetector(nn.Module):
         self.refiner = refiner
         self.post_processing = post_processing or PostProcessConfig()
 
-    def forward(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> TwoStageOutput:
-        """points: (N, 1 + F) with the frame index in column 0 (the RPN contract)."""
+    def forward(self, points: Tensor | PointBatch, batch_size: int | None = None,
+                gt: GroundTruth | None = None) -> TwoStageOutput:
+        """points: a ``PointBatch``, or (N, 1 + F) with the frame index in column 0 and ``batch_size``
+        (the RPN contract)."""
         rpn_out = self.rpn(points, batch_size, gt)
         refined = self.refiner(rpn_out, gt)
         losses = {f"rpn.{k}": v for k, v in rpn_out.losses.items()}
@@ -63,7 +66,7 @@ class TwoStageDetector(nn.Module):
         return TwoStageOutput(rpn=rpn_out, refined=refined, losses=losses, loss=loss)
 
     @torch.no_grad()
-    def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
+    def predict(self, points: Tensor | PointBatch, batch_size: int | None = None) -> list[Detections]:
         """Per-frame detections in eval mode (restores the previous train/eval mode afterwards)."""
         with eval_mode(self):
             out = self(points, batch_size)

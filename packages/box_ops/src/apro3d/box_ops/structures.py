@@ -25,6 +25,8 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "PointBatch",
+    "packed_points",
     "PointFeatures",
     "Proposals",
     "RPNOutput",
@@ -58,6 +60,74 @@ def _check_padded(cls: str, boxes: Tensor, scores: Tensor, labels: Tensor, valid
     for name, t in (("scores", scores), ("labels", labels), ("valid", valid)):
         if t.device != boxes.device:
             _fail(cls, name, f"device {boxes.device} like boxes", t)
+
+
+@dataclass(frozen=True)
+class PointBatch:
+    """An RPN's input: the raw points of ``batch_size`` frames, flat, with an integer frame index.
+
+    ``points`` (N, F) float: x, y, z, then the point features; ``batch_index`` (N,) int64 in
+    [0, batch_size). ``packed()`` is OpenPCDet's (N, 1 + F) layout with the index as column 0;
+    ``from_packed`` reads that layout back, checking once that column 0 holds whole frame numbers.
+    """
+
+    points: Tensor
+    batch_index: Tensor
+    batch_size: int
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.points, Tensor) or self.points.ndim != 2 or self.points.shape[1] < 3 \
+                or not self.points.is_floating_point():
+            if not isinstance(self.points, Tensor):
+                raise ValueError(f"PointBatch.points: expected a float (N, >=3) tensor, got "
+                                 f"{type(self.points).__name__}")
+            _fail("PointBatch", "points", "a float (N, >=3) tensor", self.points)
+        n = self.points.shape[0]
+        if not isinstance(self.batch_index, Tensor) or tuple(self.batch_index.shape) != (n,) \
+                or self.batch_index.dtype != torch.int64:
+            if not isinstance(self.batch_index, Tensor):
+                raise ValueError(f"PointBatch.batch_index: expected an int64 ({n},) tensor, got "
+                                 f"{type(self.batch_index).__name__}")
+            _fail("PointBatch", "batch_index", f"an int64 ({n},) tensor", self.batch_index)
+        if self.batch_index.device != self.points.device:
+            _fail("PointBatch", "batch_index", f"device {self.points.device} like points", self.batch_index)
+        if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size < 1:
+            raise ValueError(f"PointBatch.batch_size: expected a positive int, got {self.batch_size!r}")
+        if n and (int(self.batch_index.min()) < 0 or int(self.batch_index.max()) >= self.batch_size):
+            raise ValueError(f"PointBatch.batch_index: expected frame indices in [0, {self.batch_size}), got "
+                             f"range [{int(self.batch_index.min())}, {int(self.batch_index.max())}]")
+
+    @property
+    def num_point_features(self) -> int:
+        return int(self.points.shape[1])
+
+    def packed(self) -> Tensor:
+        """(N, 1 + F) in the points' dtype, the frame index as column 0."""
+        return torch.cat([self.batch_index.to(self.points.dtype)[:, None], self.points], dim=1)
+
+    @classmethod
+    def from_packed(cls, points: Tensor, batch_size: int) -> PointBatch:
+        """The batch of a (N, 1 + F) float tensor whose column 0 is the frame index."""
+        if not isinstance(points, Tensor) or points.ndim != 2 or points.shape[1] < 4 or not points.is_floating_point():
+            got = f"shape {tuple(points.shape)} dtype {points.dtype}" if isinstance(points, Tensor) \
+                else type(points).__name__
+            raise ValueError(f"points: expected a float (N, 1 + F) tensor [frame, x, y, z, ...], got {got}")
+        frame = points[:, 0]
+        if points.shape[0] and bool((frame != frame.round()).any()):
+            raise ValueError("points[:, 0]: expected whole frame numbers, got fractions")
+        return cls(points[:, 1:], frame.long(), batch_size)
+
+
+def packed_points(points: Tensor | PointBatch, batch_size: int | None) -> tuple[Tensor, int]:
+    """An RPN's input as ``(packed (N, 1 + F) points, batch_size)``: a ``PointBatch`` (then
+    ``batch_size`` is None or its own), or the packed layout with its ``batch_size``."""
+    if isinstance(points, PointBatch):
+        if batch_size is not None and batch_size != points.batch_size:
+            raise ValueError(f"batch_size: expected None or the PointBatch's {points.batch_size}, got {batch_size!r}")
+        return points.packed(), points.batch_size
+    if batch_size is None:
+        raise ValueError("batch_size: expected the number of frames with packed (N, 1 + F) points, got None")
+    return points, batch_size
 
 
 @dataclass(frozen=True)

@@ -49,6 +49,12 @@ class FrameBatch:
         """(P, 1 + F) float32: the batch index as column 0 (OpenPCDet's layout), then the points."""
         return torch.cat([self.batch_index.to(self.points.dtype)[:, None], self.points], dim=1)
 
+    def point_batch(self):
+        """The points as ``apro3d.box_ops.structures.PointBatch`` (an RPN's typed input)."""
+        from apro3d.box_ops.structures import PointBatch
+
+        return PointBatch(points=self.points, batch_index=self.batch_index.to(torch.int64), batch_size=self.batch_size)
+
     def ground_truth(self):
         """The boxes as ``apro3d.box_ops.structures.GroundTruth``."""
         from apro3d.box_ops.structures import GroundTruth

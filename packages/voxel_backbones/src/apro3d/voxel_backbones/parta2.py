@@ -21,7 +21,15 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import Detections, GroundTruth, PointFeatures, RPNOutput, eval_mode
+from apro3d.box_ops.structures import (
+    Detections,
+    GroundTruth,
+    PointBatch,
+    PointFeatures,
+    RPNOutput,
+    eval_mode,
+    packed_points,
+)
 
 from .anchor_head import AnchorHead, AnchorHeadConfig, HeadPredictions
 from .base_bev_backbone import BaseBEVBackbone, BEVBackboneConfig
@@ -126,8 +134,9 @@ class PartA2RPN(nn.Module):
         vc = self.config.voxelizer
         return sparse_to_point_features(x, stride, vc.voxel_size, vc.point_cloud_range[:3])
 
-    def run(self, points: Tensor, batch_size: int) -> PartA2Forward:
+    def run(self, points: Tensor | PointBatch, batch_size: int | None = None) -> PartA2Forward:
         """The dense forward shared by ``forward`` and ``predict``."""
+        points, batch_size = packed_points(points, batch_size)
         voxels = self.voxelizer(points, batch_size)
         if voxels.coords.shape[0] == 0:
             raise ValueError("points: no point of the batch lies inside point_cloud_range "
@@ -157,14 +166,16 @@ class PartA2RPN(nn.Module):
         losses.update(self.point_head.loss(out.point_cls_logits, out.point_part_logits, targets))
         return losses
 
-    def forward(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> RPNOutput:
+    def forward(self, points: Tensor | PointBatch, batch_size: int | None = None,
+                gt: GroundTruth | None = None) -> RPNOutput:
+        points, batch_size = packed_points(points, batch_size)
         out = self.run(points, batch_size)
         losses = self.losses(out, gt, batch_size) if gt is not None else {}
         proposals = self.proposal_layer(out.boxes, out.predictions.cls_logits)
         return RPNOutput(proposals=proposals, features=self.point_features(out), losses=losses)
 
     @torch.no_grad()
-    def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
+    def predict(self, points: Tensor | PointBatch, batch_size: int | None = None) -> list[Detections]:
         """The RPN alone as a detector: dense predictions through ``config.post_processing`` (score
         threshold + NMS), in eval mode (the previous mode is restored)."""
         with eval_mode(self):

@@ -27,7 +27,15 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import Detections, GroundTruth, PointFeatures, RPNOutput, eval_mode
+from apro3d.box_ops.structures import (
+    Detections,
+    GroundTruth,
+    PointBatch,
+    PointFeatures,
+    RPNOutput,
+    eval_mode,
+    packed_points,
+)
 
 from .point_head_box import PointHeadBox, PointHeadBoxConfig
 from .pointnet2_msg import PointNet2MSG, PointNet2MSGConfig
@@ -196,7 +204,8 @@ class PointRCNNRPN(nn.Module):
             out.append(pts[sample_frame_points(pts, num, s.near_depth, gen)])
         return torch.stack(out)
 
-    def run(self, points: Tensor, batch_size: int) -> PointRCNNForward:
+    def run(self, points: Tensor | PointBatch, batch_size: int | None = None) -> PointRCNNForward:
+        points, batch_size = packed_points(points, batch_size)
         sampled = self.sample(points, batch_size)
         xyz = sampled[..., :3].contiguous()
         extra = sampled[..., 3:].transpose(1, 2).contiguous() if sampled.shape[-1] > 3 else None
@@ -219,14 +228,16 @@ class PointRCNNRPN(nn.Module):
         targets = self.point_head.targets(out.flat("xyz").detach(), out.batch_index(), gt)
         return self.point_head.loss(out.flat("cls_logits"), out.flat("box_codes"), targets)
 
-    def forward(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> RPNOutput:
+    def forward(self, points: Tensor | PointBatch, batch_size: int | None = None,
+                gt: GroundTruth | None = None) -> RPNOutput:
+        points, batch_size = packed_points(points, batch_size)
         out = self.run(points, batch_size)
         losses = self.losses(out, gt, batch_size) if gt is not None else {}
         proposals = self.proposal_layer(out.boxes, out.cls_logits)
         return RPNOutput(proposals=proposals, features=self.point_feature_maps(out), losses=losses)
 
     @torch.no_grad()
-    def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
+    def predict(self, points: Tensor | PointBatch, batch_size: int | None = None) -> list[Detections]:
         """The RPN alone as a detector: score threshold + NMS of the per-point boxes, eval mode
         (restores the previous mode afterwards)."""
         with eval_mode(self):

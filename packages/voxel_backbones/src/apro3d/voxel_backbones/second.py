@@ -11,7 +11,15 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import Detections, GroundTruth, PointFeatures, RPNOutput, eval_mode
+from apro3d.box_ops.structures import (
+    Detections,
+    GroundTruth,
+    PointBatch,
+    PointFeatures,
+    RPNOutput,
+    eval_mode,
+    packed_points,
+)
 
 from .anchor_head import AnchorHead, AnchorHeadConfig, HeadPredictions
 from .base_bev_backbone import BaseBEVBackbone, BEVBackboneConfig
@@ -123,8 +131,9 @@ class SECONDRPN(nn.Module):
     def feature_strides(self) -> dict[str, int]:
         return dict(self.backbone_3d.feature_strides)
 
-    def run(self, points: Tensor, batch_size: int) -> SECONDForward:
+    def run(self, points: Tensor | PointBatch, batch_size: int | None = None) -> SECONDForward:
         """The dense forward shared by the RPN and the single-stage detector."""
+        points, batch_size = packed_points(points, batch_size)
         voxels = self.voxelizer(points, batch_size)
         if voxels.coords.shape[0] == 0:
             raise ValueError("points: no point of the batch lies inside point_cloud_range "
@@ -146,14 +155,16 @@ class SECONDRPN(nn.Module):
             raise ValueError(f"gt: expected {batch_size} frames like batch_size, got {gt.boxes.shape[0]}")
         return self.dense_head.loss(out.predictions, gt)
 
-    def forward(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> RPNOutput:
+    def forward(self, points: Tensor | PointBatch, batch_size: int | None = None,
+                gt: GroundTruth | None = None) -> RPNOutput:
+        points, batch_size = packed_points(points, batch_size)
         out = self.run(points, batch_size)
         losses = self.losses(out, gt, batch_size) if gt is not None else {}
         proposals = self.proposal_layer(out.boxes, out.predictions.cls_logits)
         return RPNOutput(proposals=proposals, features=self.point_features(out.sparse), losses=losses)
 
     @torch.no_grad()
-    def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
+    def predict(self, points: Tensor | PointBatch, batch_size: int | None = None) -> list[Detections]:
         """SECOND alone as a detector: the dense predictions through ``config.post_processing``
         (score threshold + NMS), in eval mode (the previous mode is restored)."""
         with eval_mode(self):

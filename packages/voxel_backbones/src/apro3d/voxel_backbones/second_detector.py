@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import Detections, GroundTruth
+from apro3d.box_ops.structures import Detections, GroundTruth, PointBatch, packed_points
 
 from .second import SECONDRPN, SECONDConfig
 
@@ -30,13 +30,15 @@ class SECONDDetector(nn.Module):
         self.config = config
         self.rpn = SECONDRPN(config)
 
-    def forward(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> SECONDOutput:
+    def forward(self, points: Tensor | PointBatch, batch_size: int | None = None,
+                gt: GroundTruth | None = None) -> SECONDOutput:
+        points, batch_size = packed_points(points, batch_size)
         out = self.rpn.run(points, batch_size)
         losses = self.rpn.losses(out, gt, batch_size) if gt is not None else {}
         detections = None if self.training else self.rpn.detections(out)
         return SECONDOutput(detections=detections, losses=losses)
 
-    def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
+    def predict(self, points: Tensor | PointBatch, batch_size: int | None = None) -> list[Detections]:
         """Per-frame detections in eval mode: ``SECONDRPN.predict``, the one copy of it."""
         return self.rpn.predict(points, batch_size)
 
