@@ -27,7 +27,6 @@ from apro3d.box_ops.structures import (
     PointBatch,
     PointFeatures,
     RPNOutput,
-    eval_mode,
     packed_points,
 )
 
@@ -38,7 +37,7 @@ from .mean_vfe import MeanVFE
 from .parta2_unet import DECODER_CHANNELS, DECODER_STRIDES, PartA2UNet, UNetOutput
 from .point_features import sparse_to_point_features
 from .point_intra_part_head import PointIntraPartHeadConfig, PointIntraPartOffsetHead
-from .post_processing import DetectionPostProcessor, PostProcessConfig
+from .post_processing import DetectionPostProcessor, PostProcessConfig, PredictAlone
 from .presets import KITTI_CLASSES, SYNTHETIC
 from .proposal_layer import NMSConfig, ProposalConfig, ProposalLayer
 from .second import SECONDConfig, bev_depth_of
@@ -98,7 +97,7 @@ class PartA2Forward:
     points: PointFeatures
 
 
-class PartA2RPN(nn.Module):
+class PartA2RPN(PredictAlone, nn.Module):
     """Part-A² region proposal network (``RPN`` protocol).
 
     ``forward(points (N, 1 + F) [batch, x, y, z, feats...], batch_size, gt=None) -> RPNOutput``; with
@@ -173,14 +172,6 @@ class PartA2RPN(nn.Module):
         losses = self.losses(out, gt, batch_size) if gt is not None else {}
         proposals = self.proposal_layer(out.boxes, out.predictions.cls_logits)
         return RPNOutput(proposals=proposals, features=self.point_features(out), losses=losses)
-
-    @torch.no_grad()
-    def predict(self, points: Tensor | PointBatch, batch_size: int | None = None) -> list[Detections]:
-        """The RPN alone as a detector: dense predictions through ``config.post_processing`` (score
-        threshold + NMS), in eval mode (the previous mode is restored)."""
-        with eval_mode(self):
-            out = self.run(points, batch_size)
-        return self.detections(out)
 
     def detections(self, out) -> list[Detections]:
         """A forward's dense boxes through ``config.post_processing`` (score threshold + NMS)."""

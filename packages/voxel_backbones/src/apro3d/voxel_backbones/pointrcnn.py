@@ -33,13 +33,12 @@ from apro3d.box_ops.structures import (
     PointBatch,
     PointFeatures,
     RPNOutput,
-    eval_mode,
     packed_points,
 )
 
 from .point_head_box import PointHeadBox, PointHeadBoxConfig
 from .pointnet2_msg import PointNet2MSG, PointNet2MSGConfig
-from .post_processing import DetectionPostProcessor, PostProcessConfig
+from .post_processing import DetectionPostProcessor, PostProcessConfig, PredictAlone
 from .proposal_layer import NMSConfig, ProposalConfig, ProposalLayer
 
 __all__ = ["PointSamplingConfig", "PointRCNNConfig", "PointRCNNForward", "PointRCNNRPN",
@@ -155,7 +154,7 @@ class PointRCNNForward:
         return torch.arange(b, device=self.xyz.device).repeat_interleave(n)
 
 
-class PointRCNNRPN(nn.Module):
+class PointRCNNRPN(PredictAlone, nn.Module):
     """PointRCNN region proposal network (``RPN`` protocol).
 
     ``forward(points (N, 1 + F) [frame, x, y, z, feats...], batch_size, gt=None) -> RPNOutput``; with
@@ -235,14 +234,6 @@ class PointRCNNRPN(nn.Module):
         losses = self.losses(out, gt, batch_size) if gt is not None else {}
         proposals = self.proposal_layer(out.boxes, out.cls_logits)
         return RPNOutput(proposals=proposals, features=self.point_feature_maps(out), losses=losses)
-
-    @torch.no_grad()
-    def predict(self, points: Tensor | PointBatch, batch_size: int | None = None) -> list[Detections]:
-        """The RPN alone as a detector: score threshold + NMS of the per-point boxes, eval mode
-        (restores the previous mode afterwards)."""
-        with eval_mode(self):
-            out = self.run(points, batch_size)
-        return self.detections(out)
 
     def detections(self, out) -> list[Detections]:
         """A forward's dense boxes through ``config.post_processing`` (score threshold + NMS)."""

@@ -14,11 +14,11 @@ import torch
 from torch import Tensor
 
 from apro3d.box_ops.nms import PostProcessConfig as SelectionConfig
-from apro3d.box_ops.structures import Detections
+from apro3d.box_ops.structures import Detections, PointBatch, eval_mode
 
 from .proposal_layer import NMSConfig
 
-__all__ = ["PostProcessConfig", "DetectionPostProcessor"]
+__all__ = ["PostProcessConfig", "DetectionPostProcessor", "PredictAlone"]
 
 
 @dataclass(frozen=True)
@@ -54,3 +54,15 @@ class DetectionPostProcessor:
 
         scores, labels = torch.sigmoid(cls_logits).max(dim=-1)
         return select_detections(boxes.detach(), scores, labels, None, self.config.selection)
+
+
+class PredictAlone:
+    """The RPNs' ``predict``, written once: the RPN alone as a detector — ``run`` in eval mode (every
+    submodule's mode restored afterwards), no gradient, then the RPN's own ``detections(out)``
+    (its dense boxes through ``config.post_processing``)."""
+
+    @torch.no_grad()
+    def predict(self, points: Tensor | PointBatch, batch_size: int | None = None) -> list[Detections]:
+        with eval_mode(self):
+            out = self.run(points, batch_size)
+        return self.detections(out)

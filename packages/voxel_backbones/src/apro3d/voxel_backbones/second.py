@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import torch
 from torch import Tensor, nn
 
 from apro3d.box_ops.structures import (
@@ -17,7 +16,6 @@ from apro3d.box_ops.structures import (
     PointBatch,
     PointFeatures,
     RPNOutput,
-    eval_mode,
     packed_points,
 )
 
@@ -26,7 +24,7 @@ from .base_bev_backbone import BaseBEVBackbone, BEVBackboneConfig
 from .height_compression import HeightCompression
 from .mean_vfe import MeanVFE
 from .point_features import sparse_to_point_features
-from .post_processing import DetectionPostProcessor, PostProcessConfig
+from .post_processing import DetectionPostProcessor, PostProcessConfig, PredictAlone
 from .proposal_layer import ProposalConfig, ProposalLayer
 from .voxel_backbone_8x import SparseBackboneOutput, VoxelBackBone8x
 from .voxel_res_backbone_8x import VoxelResBackBone8x
@@ -100,7 +98,7 @@ class SECONDForward:
     boxes: Tensor
 
 
-class SECONDRPN(nn.Module):
+class SECONDRPN(PredictAlone, nn.Module):
     """SECOND region proposal network (``RPN`` protocol).
 
     ``forward(points (N, 1 + F) [batch, x, y, z, feats...], batch_size, gt=None) -> RPNOutput``.
@@ -162,14 +160,6 @@ class SECONDRPN(nn.Module):
         losses = self.losses(out, gt, batch_size) if gt is not None else {}
         proposals = self.proposal_layer(out.boxes, out.predictions.cls_logits)
         return RPNOutput(proposals=proposals, features=self.point_features(out.sparse), losses=losses)
-
-    @torch.no_grad()
-    def predict(self, points: Tensor | PointBatch, batch_size: int | None = None) -> list[Detections]:
-        """SECOND alone as a detector: the dense predictions through ``config.post_processing``
-        (score threshold + NMS), in eval mode (the previous mode is restored)."""
-        with eval_mode(self):
-            out = self.run(points, batch_size)
-        return self.detections(out)
 
     def detections(self, out) -> list[Detections]:
         """A forward's dense boxes through ``config.post_processing`` (score threshold + NMS)."""
