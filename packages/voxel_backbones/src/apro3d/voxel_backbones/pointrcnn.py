@@ -27,14 +27,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import (
-    Detections,
-    GroundTruth,
-    PointBatch,
-    PointFeatures,
-    RPNOutput,
-    packed_points,
-)
+from apro3d.box_ops.structures import Detections, GroundTruth, PointBatch, PointFeatures, RPNOutput, packed_points
 
 from .point_head_box import PointHeadBox, PointHeadBoxConfig
 from .pointnet2_msg import PointNet2MSG, PointNet2MSGConfig

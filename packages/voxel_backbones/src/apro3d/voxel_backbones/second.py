@@ -10,14 +10,7 @@ from dataclasses import dataclass, field
 
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import (
-    Detections,
-    GroundTruth,
-    PointBatch,
-    PointFeatures,
-    RPNOutput,
-    packed_points,
-)
+from apro3d.box_ops.structures import Detections, GroundTruth, PointBatch, PointFeatures, RPNOutput, packed_points
 
 from .anchor_head import AnchorHead, AnchorHeadConfig, HeadPredictions
 from .base_bev_backbone import BaseBEVBackbone, BEVBackboneConfig
