@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import Detections, GroundTruth, PointFeatures, RPNOutput
+from apro3d.box_ops.structures import Detections, GroundTruth, PointBatch, PointFeatures, RPNOutput, packed_points
 
 from .anchor_head import AnchorHead, AnchorHeadConfig, HeadPredictions
 from .base_bev_backbone import BaseBEVBackbone, BEVBackboneConfig
@@ -30,7 +30,7 @@ from .mean_vfe import MeanVFE
 from .parta2_unet import DECODER_CHANNELS, DECODER_STRIDES, PartA2UNet, UNetOutput
 from .point_features import sparse_to_point_features
 from .point_intra_part_head import PointIntraPartHeadConfig, PointIntraPartOffsetHead
-from .post_processing import DetectionPostProcessor, PostProcessConfig
+from .post_processing import DetectionPostProcessor, PostProcessConfig, PredictAlone
 from .presets import KITTI_CLASSES, SYNTHETIC
 from .proposal_layer import NMSConfig, ProposalConfig, ProposalLayer
 from .second import SECONDConfig, bev_depth_of
@@ -90,7 +90,7 @@ class PartA2Forward:
     points: PointFeatures
 
 
-class PartA2RPN(nn.Module):
+class PartA2RPN(PredictAlone, nn.Module):
     """Part-A² region proposal network (``RPN`` protocol).
 
     ``forward(points (N, 1 + F) [batch, x, y, z, feats...], batch_size, gt=None) -> RPNOutput``; with
@@ -126,8 +126,9 @@ class PartA2RPN(nn.Module):
         vc = self.config.voxelizer
         return sparse_to_point_features(x, stride, vc.voxel_size, vc.point_cloud_range[:3])
 
-    def run(self, points: Tensor, batch_size: int) -> PartA2Forward:
+    def run(self, points: Tensor | PointBatch, batch_size: int | None = None) -> PartA2Forward:
         """The dense forward shared by ``forward`` and ``predict``."""
+        points, batch_size = packed_points(points, batch_size)
         voxels = self.voxelizer(points, batch_size)
         if voxels.coords.shape[0] == 0:
             raise ValueError("points: no point of the batch lies inside point_cloud_range "
@@ -157,22 +158,16 @@ class PartA2RPN(nn.Module):
         losses.update(self.point_head.loss(out.point_cls_logits, out.point_part_logits, targets))
         return losses
 
-    def forward(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> RPNOutput:
+    def forward(self, points: Tensor | PointBatch, batch_size: int | None = None,
+                gt: GroundTruth | None = None) -> RPNOutput:
+        points, batch_size = packed_points(points, batch_size)
         out = self.run(points, batch_size)
         losses = self.losses(out, gt, batch_size) if gt is not None else {}
         proposals = self.proposal_layer(out.boxes, out.predictions.cls_logits)
         return RPNOutput(proposals=proposals, features=self.point_features(out), losses=losses)
 
-    @torch.no_grad()
-    def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
-        """The RPN alone as a detector: dense predictions through ``config.post_processing`` (score
-        threshold + NMS), in eval mode (the previous mode is restored)."""
-        was_training = self.training
-        self.eval()
-        try:
-            out = self.run(points, batch_size)
-        finally:
-            self.train(was_training)
+    def detections(self, out) -> list[Detections]:
+        """A forward's dense boxes through ``config.post_processing`` (score threshold + NMS)."""
         return DetectionPostProcessor(self.config.post_processing)(out.boxes, out.predictions.cls_logits)
 
     def load_openpcdet(self, state_dict: Mapping[str, Tensor]) -> None:

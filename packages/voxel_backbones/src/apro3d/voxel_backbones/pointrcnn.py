@@ -27,11 +27,11 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from apro3d.box_ops.structures import Detections, GroundTruth, PointFeatures, RPNOutput
+from apro3d.box_ops.structures import Detections, GroundTruth, PointBatch, PointFeatures, RPNOutput, packed_points
 
 from .point_head_box import PointHeadBox, PointHeadBoxConfig
 from .pointnet2_msg import PointNet2MSG, PointNet2MSGConfig
-from .post_processing import DetectionPostProcessor, PostProcessConfig
+from .post_processing import DetectionPostProcessor, PostProcessConfig, PredictAlone
 from .proposal_layer import NMSConfig, ProposalConfig, ProposalLayer
 
 __all__ = ["PointSamplingConfig", "PointRCNNConfig", "PointRCNNForward", "PointRCNNRPN",
@@ -147,7 +147,7 @@ class PointRCNNForward:
         return torch.arange(b, device=self.xyz.device).repeat_interleave(n)
 
 
-class PointRCNNRPN(nn.Module):
+class PointRCNNRPN(PredictAlone, nn.Module):
     """PointRCNN region proposal network (``RPN`` protocol).
 
     ``forward(points (N, 1 + F) [frame, x, y, z, feats...], batch_size, gt=None) -> RPNOutput``; with
@@ -196,7 +196,8 @@ class PointRCNNRPN(nn.Module):
             out.append(pts[sample_frame_points(pts, num, s.near_depth, gen)])
         return torch.stack(out)
 
-    def run(self, points: Tensor, batch_size: int) -> PointRCNNForward:
+    def run(self, points: Tensor | PointBatch, batch_size: int | None = None) -> PointRCNNForward:
+        points, batch_size = packed_points(points, batch_size)
         sampled = self.sample(points, batch_size)
         xyz = sampled[..., :3].contiguous()
         extra = sampled[..., 3:].transpose(1, 2).contiguous() if sampled.shape[-1] > 3 else None
@@ -219,22 +220,16 @@ class PointRCNNRPN(nn.Module):
         targets = self.point_head.targets(out.flat("xyz").detach(), out.batch_index(), gt)
         return self.point_head.loss(out.flat("cls_logits"), out.flat("box_codes"), targets)
 
-    def forward(self, points: Tensor, batch_size: int, gt: GroundTruth | None = None) -> RPNOutput:
+    def forward(self, points: Tensor | PointBatch, batch_size: int | None = None,
+                gt: GroundTruth | None = None) -> RPNOutput:
+        points, batch_size = packed_points(points, batch_size)
         out = self.run(points, batch_size)
         losses = self.losses(out, gt, batch_size) if gt is not None else {}
         proposals = self.proposal_layer(out.boxes, out.cls_logits)
         return RPNOutput(proposals=proposals, features=self.point_feature_maps(out), losses=losses)
 
-    @torch.no_grad()
-    def predict(self, points: Tensor, batch_size: int) -> list[Detections]:
-        """The RPN alone as a detector: score threshold + NMS of the per-point boxes, eval mode
-        (restores the previous mode afterwards)."""
-        was_training = self.training
-        self.eval()
-        try:
-            out = self.run(points, batch_size)
-        finally:
-            self.train(was_training)
+    def detections(self, out) -> list[Detections]:
+        """A forward's dense boxes through ``config.post_processing`` (score threshold + NMS)."""
         return DetectionPostProcessor(self.config.post_processing)(out.boxes, out.cls_logits)
 
 
