@@ -43,7 +43,7 @@ from ._io import write_text_atomic
 
 __all__ = [
     "Method", "Gain", "Experiment", "EXPERIMENTS", "DATASETS", "config_path", "grid",
-    "RunPlan", "plan_runs", "run_experiment", "budget_overrides",
+    "RunPlan", "plan_runs", "run_action", "run_experiment", "budget_overrides",
 ]
 
 DATASETS = ("synthetic", "kitti")
@@ -209,19 +209,26 @@ def plan_runs(experiment: str, out: str | os.PathLike, seeds: Sequence[int], *, 
     for seed in seeds:
         for m in exp.methods:
             d = run_dir(out, exp.name, m.key, int(seed))
-            if (d / "metrics.json").is_file():
-                action = "skip"
-            elif (d / "error.json").is_file():
-                action = "retry"
-            elif d.is_dir() and any(d.iterdir()):
-                action = "continue"
-            else:
-                action = "start"
-            if action != "start" and not resume:
-                raise ValueError(f"--out: {d} already holds a run; pass --resume to skip finished runs and "
-                                 f"continue the others, or choose another --out")
-            plans.append(RunPlan(m.key, int(seed), d, action))
+            plans.append(RunPlan(m.key, int(seed), d, run_action(d, resume=resume)))
     return plans
+
+
+def run_action(d: Path, *, resume: bool) -> str:
+    """What to do with the run folder ``d``: ``skip`` (it has ``metrics.json``), ``retry`` (it failed:
+    ``error.json``), ``continue`` (it holds files of an interrupted run) or ``start``. Anything but
+    ``start`` needs ``resume``: results are never mixed or overwritten silently."""
+    if (d / "metrics.json").is_file():
+        action = "skip"
+    elif (d / "error.json").is_file():
+        action = "retry"
+    elif d.is_dir() and any(d.iterdir()):
+        action = "continue"
+    else:
+        action = "start"
+    if action != "start" and not resume:
+        raise ValueError(f"--out: {d} already holds a run; pass --resume to skip finished runs and "
+                         f"continue the others, or choose another --out")
+    return action
 
 
 # --------------------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -289,11 +289,19 @@ def render_chart(report: Mapping[str, Any], path: str | os.PathLike) -> Path:
     return atomic_write(path, lambda tmp: image.save(tmp, format="PNG"))
 
 
+def write_report_files(folder: str | os.PathLike, stem: str, report: Mapping[str, Any],
+                       markdown: Callable[[Mapping[str, Any]], str],
+                       chart: Callable[[Mapping[str, Any], Path], Path]) -> dict[str, Path]:
+    """``STEM.json``, ``STEM.md`` (``markdown(report)``) and ``STEM.png`` (``chart``) in ``folder``, each
+    written whole."""
+    folder = Path(folder)
+    return {
+        "json": write_text_atomic(folder / f"{stem}.json", json.dumps(report, indent=2) + "\n"),
+        "markdown": write_text_atomic(folder / f"{stem}.md", markdown(report)),
+        "png": chart(report, folder / f"{stem}.png"),
+    }
+
+
 def write_report(exp_dir: str | os.PathLike, report: Mapping[str, Any]) -> dict[str, Path]:
     """``report.json``, ``report.md`` and ``report.png`` in ``exp_dir``, each written whole."""
-    exp_dir = Path(exp_dir)
-    return {
-        "json": write_text_atomic(exp_dir / "report.json", json.dumps(report, indent=2) + "\n"),
-        "markdown": write_text_atomic(exp_dir / "report.md", format_markdown(report)),
-        "png": render_chart(report, exp_dir / "report.png"),
-    }
+    return write_report_files(exp_dir, "report", report, format_markdown, render_chart)

@@ -19,7 +19,6 @@ judged. Runs are ordered seed by seed, budgets ascending, so a whole one-seed cu
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shlex
@@ -30,8 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ._io import atomic_write, write_text_atomic
-from .ablation_report import mean_std
+from ._io import atomic_write
+from .ablation import run_action
+from .ablation_report import _read_run, mean_std, write_report_files
 
 __all__ = ["FLAT_AP", "METRICS", "CurvePlan", "plan_curve_runs", "curve_run_dir", "run_curves",
            "build_curve_report", "format_curves_markdown", "render_curves", "write_curve_report",
@@ -104,18 +104,7 @@ def plan_curve_runs(names: Sequence[str], steps: Sequence[int], seeds: Sequence[
         for s in steps:
             for name in names:
                 d = curve_run_dir(out, name, s, seed)
-                if (d / "metrics.json").is_file():
-                    action = "skip"
-                elif (d / "error.json").is_file():
-                    action = "retry"
-                elif d.is_dir() and any(d.iterdir()):
-                    action = "continue"
-                else:
-                    action = "start"
-                if action != "start" and not resume:
-                    raise ValueError(f"--out: {d} already holds a run; pass --resume to skip finished runs "
-                                     f"and continue the others, or choose another --out")
-                plans.append(CurvePlan(name, s, seed, d, action))
+                plans.append(CurvePlan(name, s, seed, d, run_action(d, resume=resume)))
     return plans
 
 
@@ -194,19 +183,6 @@ def run_curves(
 # the report
 
 
-def _read(path: Path) -> dict[str, Any]:
-    for name, status in (("metrics.json", "ok"), ("error.json", "failed")):
-        f = path / name
-        if f.is_file():
-            try:
-                data = json.loads(f.read_text())
-            except (OSError, json.JSONDecodeError) as exc:
-                return {"status": "failed", "error": f"{f}: unreadable ({exc})"}
-            data["status"] = status
-            return data
-    return {"status": "pending"}
-
-
 def _ap(stage: Mapping[str, Any] | None, cls: str, view: str) -> float | None:
     try:
         value = stage[cls][view]["R40"]["moderate"]
@@ -240,7 +216,7 @@ def build_curve_report(out: str | os.PathLike, names: Sequence[str], steps: Sequ
     names, steps, seeds = _check_names(names), _check_budgets(steps), _check_seeds(seeds)
     curves = []
     for name in names:
-        runs = {(s, k): _read(curve_run_dir(out, name, s, k)) for s in steps for k in seeds}
+        runs = {(s, k): _read_run(curve_run_dir(out, name, s, k)) for s in steps for k in seeds}
         stages = ["final"] + (["first_stage"] if any(r.get("first_stage") for r in runs.values()
                                                      if r["status"] == "ok") else [])
         entry: dict[str, Any] = {"name": name, "stages": {}, "runs": []}
@@ -403,9 +379,4 @@ def render_curves(report: Mapping[str, Any], path: str | os.PathLike, view: str 
 
 def write_curve_report(out: str | os.PathLike, report: Mapping[str, Any]) -> dict[str, Path]:
     """``curves.json``, ``curves.md`` and ``curves.png`` in ``out``, each written whole."""
-    out = Path(out)
-    return {
-        "json": write_text_atomic(out / "curves.json", json.dumps(report, indent=2) + "\n"),
-        "markdown": write_text_atomic(out / "curves.md", format_curves_markdown(report)),
-        "png": render_curves(report, out / "curves.png"),
-    }
+    return write_report_files(out, "curves", report, format_curves_markdown, render_curves)
