@@ -60,15 +60,11 @@ def test_two_ranks_on_the_real_model_hold_identical_weights_and_match_the_oracle
                    for got, want in ((r0["losses"], one["losses"][0]), (r1["losses"], one["losses"][1]))
                    for k in want[step])
 
-    if worst(0) > 0 or worst(2) > 0:
-        # measured on the merged main (2026-12-17): the first step's losses (same weights, same frames)
-        # differ from the oracle's by ~6e-7 relative (rank 0 rpn_cls 1.2102960 vs 1.2102953), and by the
-        # third step a loss term differs by ~50 % (ROI sampling is discrete, so rounding grows); before the
-        # merge of the training shuffle and the RFE's row kernels the two agreed bit for bit. The ranks
-        # still hold identical weights after every step (asserted above).
-        assert worst(0) < 1e-5, f"DDP and the one-process oracle differ by {worst(0):.3g} relative at step 1"
-        pytest.xfail(f"DDP equals the oracle to {worst(0):.2g} relative at step 1 ({worst(2):.2g} at step 3), "
-                     "not bit for bit; cause not found")
+    # bit for bit: the one-process oracle once normalised BatchNorm on 2 torch threads while the ranks'
+    # first step ran on 1 (2.9e-6 relative at step 1, 0.5 by step 3), because the first numba kernel
+    # call (ROI pooling) moved torch to numba's thread count; box_ops.numba_threads keeps torch's
+    assert all(worst(s) == 0 for s in range(3)), (
+        f"DDP and the one-process oracle differ by {worst(0):.3g} relative at step 1, {worst(2):.3g} at step 3")
     for got, want in zip(steps_ddp, steps_one, strict=True):
         for key in want:
             torch.testing.assert_close(got[key], want[key], rtol=0, atol=0, msg=key)

@@ -25,6 +25,10 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from .numba_threads import start_numba_threads
+
+start_numba_threads()  # before any parallel kernel runs: keeps torch's thread count
+
 # Scratch polygon capacity. Clipping a quadrilateral by four half-planes yields at most 8 vertices
 # for a convex input; 24 also covers the worst case a rounding-induced non-convex chain could
 # produce (each half-plane adds at most half of the current count), so no write can overflow.

@@ -10,6 +10,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .numba_threads import start_numba_threads
+
+start_numba_threads()  # before any parallel kernel runs: keeps torch's thread count
+
 
 @numba.njit(cache=True)
 def _soa(xyz):

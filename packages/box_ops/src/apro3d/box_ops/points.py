@@ -27,6 +27,9 @@ import numba
 import numpy as np
 
 from ._arrays import check_array, check_boxes, check_same_kind, is_cuda, is_torch
+from .numba_threads import start_numba_threads
+
+start_numba_threads()  # before any parallel kernel runs: keeps torch's thread count
 
 __all__ = ["points_in_boxes", "points_in_boxes_mask"]
 

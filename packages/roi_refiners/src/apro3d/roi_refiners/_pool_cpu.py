@@ -7,6 +7,10 @@ import math
 import numba
 import numpy as np
 
+from apro3d.box_ops.numba_threads import start_numba_threads
+
+start_numba_threads()  # before any parallel kernel runs: keeps torch's thread count
+
 
 @numba.njit(cache=True, inline="always")
 def _inside(x, y, z, cx, cy, cz, hx, hy, hz, cosa, sina):

@@ -13,6 +13,10 @@ import math
 import numba
 import numpy as np
 
+from apro3d.box_ops.numba_threads import start_numba_threads
+
+start_numba_threads()  # before any parallel kernel runs: keeps torch's thread count
+
 
 @numba.njit(cache=True, inline="always")
 def voxel_of(x, y, z, cx, cy, cz, dx, dy, dz, cosa, sina, gx, gy, gz):

@@ -15,6 +15,10 @@ import numba
 import numpy as np
 from numba import prange
 
+from apro3d.box_ops.numba_threads import start_numba_threads
+
+start_numba_threads()  # before any parallel kernel runs: keeps torch's thread count
+
 # No match yet in the first pass; a detection must score strictly above it to be taken.
 _NO_DETECTION = -10000000.0
 

@@ -3,6 +3,10 @@
 import numba
 import numpy as np
 
+from apro3d.box_ops.numba_threads import start_numba_threads
+
+start_numba_threads()  # before any parallel kernel runs: keeps torch's thread count
+
 
 @numba.njit(parallel=True, cache=True, fastmath=False)
 def cast_first_hits(origin, dirs, v0, e1, e2, starts, lo, hi, ground, max_range,
