@@ -154,8 +154,14 @@ def test_pointrcnn_overfits_two_frames():
         pytest.xfail(f"loss fell to a quarter: {loss_fell} (first {np.mean(losses[:3]):.3f}, last "
                      f"{np.mean(losses[-10:]):.3f}); BEV 0.5 after NMS {recall_final:.2f}: {best_final}")
     if recall_roi < 1.0 or recall_rcnn < 1.0:
-        # measured once in 3D (13:45 UTC, load ~7): best proposal per car 0.914 / 0.695 / 0.805 / 0.876
-        # (recall_roi_0.7 = 0.75); the refined figures of that run were not reached (it stopped there)
+        # measured (27cfb4b + numba_threads, 16:41 UTC, the same figures as the 13:45 run to the third
+        # decimal: the run is reproducible here): best proposal per car (frame 0's car, then frame 1's
+        # three) 0.886 / 0.724 / 0.833 / 0.754, so recall_roi_0.7 = 1.0; best refined box 0.914 / 0.695 /
+        # 0.805 / 0.876 (the 13:45 note called these proposals), so recall_rcnn_0.7 = 0.75. The car at
+        # 0.695 is frame 1's first (13.6 m, 696 returns, 41 of the 2048 sampled points): the head moved its
+        # best proposal (0.724) 0.14 m in x and 0.15 m in y (sizes and yaw within 0.01). Its frame shares
+        # the 8 foreground ROIs of 16 with two other cars: measured on the trained model, 1.8 sampled
+        # foreground ROIs per step that are not the GT box itself, against 7.2 for frame 0's lone car
         pytest.xfail(f"3D recall at 0.7 not reached: rois {best_roi}, refined {best_rcnn}")
 
 
