@@ -6,10 +6,11 @@ The frames: the synthetic KITTI-like world (seed 3, frames 0 and 1) with cars on
 points per frame, ground included). A reduced but real configuration so that it runs on a CPU in
 minutes: 2048 sampled points per frame instead of 16384 with SA levels of 512 / 128 / 32 / 8 centres
 (radii, neighbour counts and every layer width as OpenPCDet's: 4,038,819 parameters), 64 pooled
-points and 16 sampled ROIs per frame in the head, with the GT boxes among the ROI candidates (so that
-the head has foreground from the first step). BatchNorm momentum 0.5 (a few dozen steps are too few for
-0.1 to bring the running statistics used in eval mode near the training batches'). One torch thread:
-on a shared 2-core machine two threads are several times slower here.
+points and 64 sampled ROIs per frame in PointRCNN's head (16 in the RFE's), with the GT boxes among
+the ROI candidates (so that the head has foreground from the first step). BatchNorm momentum 0.5 (a
+few dozen steps are too few for 0.1 to bring the running statistics used in eval mode near the
+training batches'). One torch thread: on a shared 2-core machine two threads are several times slower
+here.
 """
 
 from __future__ import annotations
@@ -119,24 +120,26 @@ def test_pointrcnn_overfits_two_frames():
     ``generate_recall_record``: every car has an eval-mode proposal, and a refined box of some proposal
     before the score threshold and NMS, at 3D IoU strictly above 0.7); and after post-processing
     (score >= 0.1, NMS 0.1) every car is still detected at BEV IoU above 0.5 (not an OpenPCDet record).
-    The figures measured below were BEV IoU (this test's earlier definition); the 3D figures of this
-    definition were not measured when it changed.
+    The figures in the next paragraph were BEV IoU (this test's earlier definition); the 3D figures of
+    this definition, and why 64 ROIs per frame, are in the comment before the assertions.
 
     Why not 0.7 after NMS: the head's confidence is PointRCNN's ``cls`` type (label 1 above 3D IoU
     0.6, 0 below 0.45, no loss in between), so it says "car or not" and does not rank localisation;
     an ROI in the unsupervised 0.45-0.6 band can outscore the tight ones and survive NMS 0.1. Measured
-    on this code (shared 2-core CPU; the numba / torch reductions are not bit-reproducible, so
-    trajectories differ), best refined box per car before NMS: 0.94 / 0.83 / 0.86 / 0.91 with this
+    on earlier code states with 16 ROIs per frame and BEV IoU (a run of one code state is reproducible on
+    one machine: the 13:45 and 16:41 runs of 2026-12-17 agree to the third decimal), best refined box per
+    car before NMS: 0.94 / 0.83 / 0.86 / 0.91 with this
     setting, 0.93 / 0.77 / 0.93 / 0.86 with a head learning rate of 0.01, 0.93 / 0.90 / 0.87 / 0.91
     with 32 ROIs per frame (lowest best proposal 0.75); after NMS the lowest car was 0.63-0.73 in each,
     and 0.63 in both runs of the previous session. With 140 steps one car was missed even at
     0.5: PointNet++'s point-wise boxes need far longer than SECOND's anchors (test_second_learning.py:
-    100 steps). About 2 minutes on an idle 2-core machine (~0.35 s a step)."""
+    100 steps). About 2 minutes on an idle 2-core machine (~0.35 s a step) with 16 ROIs per frame; 64
+    cost more in the head (not timed idle: 26 minutes at load ~10 beside another run)."""
     torch.manual_seed(0)
     points, gt = _frames()
     head = PointRCNNHead(PointRCNNHeadConfig(
         num_points=64, sa_npoints=(16, 4, None),
-        targets=replace(PointRCNNHeadConfig().targets, rois_per_frame=16, add_gt_to_candidates=True)))
+        targets=replace(PointRCNNHeadConfig().targets, rois_per_frame=64, add_gt_to_candidates=True)))
     det = TwoStageDetector(_rpn(), head)
     losses = _train(det, points, gt, STEPS, rpn_lr=0.01, refiner_lr=0.003)
     loss_fell = np.mean(losses[-10:]) < 0.25 * np.mean(losses[:3])
@@ -147,22 +150,17 @@ def test_pointrcnn_overfits_two_frames():
     recall_roi, best_roi = _recall([props.boxes[b][props.valid[b]] for b in range(2)], gt, 0.7)
     recall_rcnn, best_rcnn = _recall([refined.boxes[b][refined.valid[b]] for b in range(2)], gt, 0.7)
     recall_final, best_final = _recall([d.boxes for d in det.predict(points, 2)], gt, 0.5, iou=iou_bev)
-    if not loss_fell or recall_final < 1.0:
-        # seen failing in the clean-clone run of the merged main (2026-12-17: the ROI sampler, shuffle and
-        # kernel changes of that day landed together); which of the two criteria missed was not recorded
-        # there, so the run itself reports the figures
-        pytest.xfail(f"loss fell to a quarter: {loss_fell} (first {np.mean(losses[:3]):.3f}, last "
-                     f"{np.mean(losses[-10:]):.3f}); BEV 0.5 after NMS {recall_final:.2f}: {best_final}")
-    if recall_roi < 1.0 or recall_rcnn < 1.0:
-        # measured (27cfb4b + numba_threads, 16:41 UTC, the same figures as the 13:45 run to the third
-        # decimal: the run is reproducible here): best proposal per car (frame 0's car, then frame 1's
-        # three) 0.886 / 0.724 / 0.833 / 0.754, so recall_roi_0.7 = 1.0; best refined box 0.914 / 0.695 /
-        # 0.805 / 0.876 (the 13:45 note called these proposals), so recall_rcnn_0.7 = 0.75. The car at
-        # 0.695 is frame 1's first (13.6 m, 696 returns, 41 of the 2048 sampled points): the head moved its
-        # best proposal (0.724) 0.14 m in x and 0.15 m in y (sizes and yaw within 0.01). Its frame shares
-        # the 8 foreground ROIs of 16 with two other cars: measured on the trained model, 1.8 sampled
-        # foreground ROIs per step that are not the GT box itself, against 7.2 for frame 0's lone car
-        pytest.xfail(f"3D recall at 0.7 not reached: rois {best_roi}, refined {best_rcnn}")
+    assert loss_fell, (np.mean(losses[:3]), np.mean(losses[-10:]))
+    # 64 ROIs per frame, not 16: with 16 (8 foreground), frame 1 splits its foreground over three cars
+    # (measured on the trained model: 1.8 sampled foreground ROIs per step on its first car that are not
+    # its GT box, 7.2 on frame 0's lone car; 4.9 with 64), and that car's best refined box stayed at 3D IoU 0.695
+    # (proposals 0.886 / 0.724 / 0.833 / 0.754, refined 0.914 / 0.695 / 0.805 / 0.876); with 32 the same
+    # car was lost (proposal 0.341, refined 0.392, none after NMS). With 64: proposals 0.884 / 0.810 /
+    # 0.820 / 0.797, refined 0.957 / 0.773 / 0.933 / 0.934, after NMS (BEV) 0.807 / 0.867 / 0.968 / 0.774,
+    # and all above the thresholds at step 300 too (2026-12-17, one run per setting)
+    assert recall_roi == 1.0, f"recall_roi_0.7 {recall_roi}: best proposal per car {best_roi}"
+    assert recall_rcnn == 1.0, f"recall_rcnn_0.7 {recall_rcnn}: best refined box per car {best_rcnn}"
+    assert recall_final == 1.0, f"BEV 0.5 after NMS {recall_final}: {best_final}"
 
 
 def _matched_iou(out, gt):
