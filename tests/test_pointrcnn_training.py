@@ -134,7 +134,7 @@ def test_pointrcnn_overfits_two_frames():
     and 0.63 in both runs of the previous session. With 140 steps one car was missed even at
     0.5: PointNet++'s point-wise boxes need far longer than SECOND's anchors (test_second_learning.py:
     100 steps). About 2 minutes on an idle 2-core machine (~0.35 s a step) with 16 ROIs per frame; 64
-    cost more in the head (not timed idle: 26 minutes at load ~10 beside another run)."""
+    cost more in the head (not timed idle: 9.5 minutes at load ~5, 26 at load ~10 beside another run)."""
     torch.manual_seed(0)
     points, gt = _frames()
     head = PointRCNNHead(PointRCNNHeadConfig(
