@@ -14,6 +14,9 @@ import numba
 import numpy as np
 
 from apro3d.box_ops.inside import in_box_frame
+from apro3d.box_ops.numba_threads import start_numba_threads
+
+start_numba_threads()  # before any parallel kernel runs: keeps torch's thread count
 
 
 @numba.njit(cache=True, inline="always")
