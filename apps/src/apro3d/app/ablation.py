@@ -309,9 +309,13 @@ def _calibrate_schedule(cfg, log: Callable[[str], None]):
 def _span_steps(cfg):
     """A budget in steps (``train.max_steps``): enough epochs for the whole schedule to run (the trainer
     stops at whichever of epochs and steps comes first)."""
-    from .experiment import TrainingFrames
+    from .experiment import open_split
 
-    steps_per_epoch = max(1, len(TrainingFrames(cfg)) // cfg.train.batch_size)
+    # the trainer's dataset has one sample per training frame: count them without building it (its GT
+    # database reads every frame)
+    frames = len(open_split(cfg.data, cfg.data.train_split, None, box_columns=cfg.model.rpn.box_size,
+                            training=True))
+    steps_per_epoch = max(1, frames // cfg.train.batch_size)
     epochs = max(cfg.train.epochs, -(-cfg.train.max_steps // steps_per_epoch))
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, epochs=epochs))
 
