@@ -31,9 +31,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # folder, distribution, modules that need an optional dependency (not imported), what it must not pull.
 # box_ops: `testing` needs the [testing] extra (hypothesis); `structures` holds the RPN/refiner
-# contract as torch dataclasses, torch being optional for box_ops (DESIGN.md section 1).
+# contract as torch dataclasses and `pointnet` the PointNet++ torch modules, torch being optional for
+# box_ops (DESIGN.md section 1).
 CASES = {
-    "box_ops": ("packages/box_ops", "apro3d-box-ops", {"apro3d.box_ops.testing", "apro3d.box_ops.structures"},
+    "box_ops": ("packages/box_ops", "apro3d-box-ops", {"apro3d.box_ops.testing", "apro3d.box_ops.structures",
+                                                   "apro3d.box_ops.pointnet"},
                 {"torch", "spconv"}),
     "datasets3d": ("packages/datasets3d", "apro3d-datasets3d", set(), {"spconv"}),
     "voxel_backbones": ("packages/voxel_backbones", "apro3d-voxel-backbones", set(), set()),
