@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -130,6 +131,29 @@ def test_bev_backbone_shapes_and_config_errors():
         BEVBackboneConfig(upsample_strides=(1, 4))
     with pytest.raises(ValueError, match="layer_strides"):
         BEVBackboneConfig(layer_strides=(1,))
+
+
+def test_bev_backbone_upsampled_output():
+    """An output scale above 1 (every level upsampled past the input, as OpenPCDet's PointPillars
+    does) gives a map that many times finer, and SECOND's head stride must follow it."""
+    cfg = BEVBackboneConfig(layer_nums=(1, 1), num_filters=(8, 16), upsample_strides=(2, 4),
+                            num_upsample_filters=(8, 8))
+    assert cfg.output_scale == 2 and cfg.cumulative_strides == (1, 2)
+    with torch.no_grad():
+        out = BaseBEVBackbone(4, cfg).eval()(torch.randn(1, 4, 6, 10))
+    assert out.shape == (1, 16, 12, 20)
+    from fractions import Fraction
+    assert BEVBackboneConfig(layer_strides=(2, 2, 2), upsample_strides=(1, 2, 4), layer_nums=(0, 0, 0),
+                             num_filters=(4, 4, 4), num_upsample_filters=(4, 4, 4)).output_scale == Fraction(1, 2)
+    with pytest.raises(ValueError, match="one resolution"):
+        BEVBackboneConfig(upsample_strides=(2, 2))
+
+    base = KITTI
+    fine = dataclasses.replace(base, bev=dataclasses.replace(base.bev, upsample_strides=(2, 4)),
+                               head=dataclasses.replace(base.head, feature_map_stride=4))
+    assert fine.head.feature_map_stride == 4
+    with pytest.raises(ValueError, match="gives stride 4, got 8"):
+        dataclasses.replace(base, bev=fine.bev)
 
 
 def test_voxel_centres_by_hand():

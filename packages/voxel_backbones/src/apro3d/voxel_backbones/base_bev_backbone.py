@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from fractions import Fraction
 
 import torch
 from torch import Tensor, nn
@@ -16,7 +17,10 @@ __all__ = ["BEVBackboneConfig", "BaseBEVBackbone"]
 class BEVBackboneConfig:
     """Per level ``i``: ``layer_nums[i]`` extra 3x3 convs after a 3x3 conv of stride ``layer_strides[i]``
     with ``num_filters[i]`` channels, then a transposed conv of stride ``upsample_strides[i]`` to
-    ``num_upsample_filters[i]`` channels. The levels' outputs are concatenated."""
+    ``num_upsample_filters[i]`` channels. The levels' outputs are concatenated, so every level must
+    end at the same resolution: ``upsample_strides[i]`` / (product of ``layer_strides[:i + 1]``) is
+    one ratio for all levels, the ``output_scale`` of the map (OpenPCDet's SECOND: strides (1, 2),
+    upsampling (1, 2), scale 1; its PointPillars: (2, 2, 2) and (1, 2, 4), scale 1/2)."""
 
     layer_nums: tuple[int, ...] = (5, 5)
     layer_strides: tuple[int, ...] = (1, 2)
@@ -34,12 +38,25 @@ class BEVBackboneConfig:
                 raise ValueError(f"{name}: expected positive ints, got {getattr(self, name)!r}")
         if not all(isinstance(x, int) and x >= 0 for x in self.layer_nums):
             raise ValueError(f"layer_nums: expected non-negative ints, got {self.layer_nums!r}")
-        total = 1
-        for s, u in zip(self.layer_strides, self.upsample_strides, strict=True):
+        scales = [Fraction(u, s) for s, u in zip(self.cumulative_strides, self.upsample_strides, strict=True)]
+        if len(set(scales)) != 1:
+            raise ValueError(f"upsample_strides: every level must end at one resolution (upsample stride / "
+                             f"cumulative layer stride the same), got cumulative strides "
+                             f"{self.cumulative_strides} and upsample strides {self.upsample_strides}")
+
+    @property
+    def cumulative_strides(self) -> tuple[int, ...]:
+        """The stride of each level's blocks relative to the input map."""
+        out, total = [], 1
+        for s in self.layer_strides:
             total *= s
-            if total != u:
-                raise ValueError(f"upsample_strides: level outputs must return to the input resolution, "
-                                 f"expected cumulative layer strides {total}, got {u}")
+            out.append(total)
+        return tuple(out)
+
+    @property
+    def output_scale(self) -> Fraction:
+        """Output map size / input map size (1: the input resolution; 2: twice as fine)."""
+        return Fraction(self.upsample_strides[0], self.cumulative_strides[0])
 
 
 def _bn2d(c: int) -> nn.BatchNorm2d:
@@ -47,7 +64,8 @@ def _bn2d(c: int) -> nn.BatchNorm2d:
 
 
 class BaseBEVBackbone(nn.Module):
-    """``(B, C_in, H, W)`` -> ``(B, sum(num_upsample_filters), H, W)``."""
+    """``(B, C_in, H, W)`` -> ``(B, sum(num_upsample_filters), H * s, W * s)``, ``s`` the config's
+    ``output_scale``."""
 
     def __init__(self, input_channels: int, config: BEVBackboneConfig) -> None:
         super().__init__()
@@ -71,9 +89,7 @@ class BaseBEVBackbone(nn.Module):
     def forward(self, bev: Tensor) -> Tensor:
         if bev.ndim != 4 or bev.shape[1] != self.input_channels:
             raise ValueError(f"bev: expected shape (B, {self.input_channels}, H, W), got {tuple(bev.shape)}")
-        stride = 1
-        for s in self.config.layer_strides:
-            stride *= s
+        stride = self.config.cumulative_strides[-1]
         if bev.shape[2] % stride or bev.shape[3] % stride:
             raise ValueError(f"bev: expected H and W divisible by {stride}, got {tuple(bev.shape[2:])}")
         ups = []

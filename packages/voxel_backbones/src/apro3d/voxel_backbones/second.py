@@ -7,6 +7,7 @@ exposes the sparse backbone's four maps ``x_conv1`` ... ``x_conv4`` as ``PointFe
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from fractions import Fraction
 
 from torch import Tensor, nn
 
@@ -59,15 +60,14 @@ class SECONDConfig:
         nx, ny, nz = self.voxelizer.grid_size
         if bev_depth_of(nz) < 1:
             raise ValueError(f"voxelizer: expected at least 16 voxels along z for an 8x backbone, got {nz}")
-        stride = self.head.feature_map_stride
-        for s in self.bev.layer_strides:
-            stride *= s
+        stride = 8 * self.bev.cumulative_strides[-1]
         if nx % stride or ny % stride:
-            raise ValueError(f"voxelizer: expected nx, ny divisible by {stride} (head stride x BEV strides), "
+            raise ValueError(f"voxelizer: expected nx, ny divisible by {stride} (the 8x backbone x BEV strides), "
                              f"got {nx} x {ny}")
-        if self.head.feature_map_stride != 8:
-            raise ValueError(f"head.feature_map_stride: an 8x backbone gives stride 8, got "
-                             f"{self.head.feature_map_stride}")
+        expected = Fraction(8) / self.bev.output_scale
+        if self.head.feature_map_stride != expected:
+            raise ValueError(f"head.feature_map_stride: an 8x backbone with a BEV output scale of "
+                             f"{self.bev.output_scale} gives stride {expected}, got {self.head.feature_map_stride}")
 
     @property
     def class_names(self) -> tuple[str, ...]:
