@@ -5,6 +5,8 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.apro3d-installed
+# test workers (pytest-xdist): one per core, at most 4 (each holds its own torch and test world)
+TEST_WORKERS ?= auto
 PROJECTS := packages/box_ops packages/datasets3d packages/voxel_backbones packages/roi_refiners apps
 PYPROJECTS := $(addsuffix /pyproject.toml,$(PROJECTS))
 # setuptools prints a ten-line notice per editable project ("Editable installation"); it says nothing
@@ -34,7 +36,7 @@ $(STAMP): constraints.txt $(PYPROJECTS) tools/check_python.py
 	@echo "apro3d: $(VENV) ready"
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --maxprocesses 4 --dist worksteal --durations=25
 
 demo: $(STAMP)
 	$(PY) -m apro3d.app demo

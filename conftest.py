@@ -9,6 +9,16 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent
 
+# `make test` runs the suite on pytest-xdist workers, one per core. A worker left on torch's default
+# (all cores) shares those cores with the other workers' threads, and this suite's small CPU matmuls
+# run several times slower oversubscribed than on one thread each; so each worker, and any process a
+# test starts, gets one OpenMP thread unless the caller chose a count. (Set before any test module
+# imports torch: xdist names the worker in PYTEST_XDIST_WORKER before it reads this file.) numba's own
+# count is left alone: the kernel-path tests compare its parallel and serial paths.
+if os.environ.get("PYTEST_XDIST_WORKER") and "OMP_NUM_THREADS" not in os.environ:
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+
 
 def _test_data() -> Path:
     """tests/data of this checkout, or the copy named by APRO3D_TEST_DATA (same layout)."""
