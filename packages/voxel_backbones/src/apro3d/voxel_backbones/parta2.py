@@ -33,7 +33,7 @@ from .point_intra_part_head import PointIntraPartHeadConfig, PointIntraPartOffse
 from .post_processing import DetectionPostProcessor, PostProcessConfig, PredictAlone
 from .presets import KITTI_CLASSES, SYNTHETIC
 from .proposal_layer import NMSConfig, ProposalConfig, ProposalLayer
-from .second import SECONDConfig, bev_depth_of
+from .second import AnchorRPNConfigProperties, SECONDConfig, bev_depth_of
 from .voxel_backbone_8x import FEATURE_STRIDES
 from .voxelizer import Voxelizer, VoxelizerConfig
 
@@ -47,7 +47,7 @@ _ENCODER_CHANNELS = {"x_conv1": 16, "x_conv2": 32, "x_conv3": 64, "x_conv4": 64}
 
 
 @dataclass(frozen=True)
-class PartA2Config:
+class PartA2Config(AnchorRPNConfigProperties):
     """Everything that defines a Part-A² RPN (the SECOND fields, the 3D backbone fixed to the U-Net,
     plus the point head). Presets: ``PARTA2_KITTI``, ``PARTA2_SYNTHETIC`` below."""
 
@@ -63,18 +63,6 @@ class PartA2Config:
         # the encoder, BEV and anchor head are SECOND's: the same checks (grid depth, strides) apply
         SECONDConfig(voxelizer=self.voxelizer, head=self.head, num_point_features=self.num_point_features,
                      bev=self.bev, proposals=self.proposals, post_processing=self.post_processing)
-
-    @property
-    def class_names(self) -> tuple[str, ...]:
-        return self.head.class_names
-
-    @property
-    def point_cloud_range(self) -> tuple[float, ...]:
-        return tuple(self.voxelizer.point_cloud_range)
-
-    @property
-    def box_size(self) -> int:
-        return self.head.box_size
 
 
 @dataclass(frozen=True)

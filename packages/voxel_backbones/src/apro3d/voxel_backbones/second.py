@@ -40,8 +40,25 @@ def bev_depth_of(nz: int) -> int:
     return d
 
 
+class AnchorRPNConfigProperties:
+    """The RPN-protocol properties of a config with an anchor ``head`` and a ``voxelizer`` (SECOND's,
+    Part-A²'s)."""
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        return self.head.class_names
+
+    @property
+    def point_cloud_range(self) -> tuple[float, ...]:
+        return tuple(self.voxelizer.point_cloud_range)
+
+    @property
+    def box_size(self) -> int:
+        return self.head.box_size
+
+
 @dataclass(frozen=True)
-class SECONDConfig:
+class SECONDConfig(AnchorRPNConfigProperties):
     """Everything that defines a SECOND model. Presets: ``apro3d.voxel_backbones.presets``."""
 
     voxelizer: VoxelizerConfig
@@ -68,18 +85,6 @@ class SECONDConfig:
         if self.head.feature_map_stride != expected:
             raise ValueError(f"head.feature_map_stride: an 8x backbone with a BEV output scale of "
                              f"{self.bev.output_scale} gives stride {expected}, got {self.head.feature_map_stride}")
-
-    @property
-    def class_names(self) -> tuple[str, ...]:
-        return self.head.class_names
-
-    @property
-    def point_cloud_range(self) -> tuple[float, ...]:
-        return tuple(self.voxelizer.point_cloud_range)
-
-    @property
-    def box_size(self) -> int:
-        return self.head.box_size
 
 
 @dataclass(frozen=True)
