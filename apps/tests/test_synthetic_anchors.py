@@ -5,10 +5,10 @@ An anchor is a positive when its BEV IoU with a ground-truth box reaches the cla
 threshold trains only through the assigner's forced best match. With a 1.28 m anchor grid (an 8x
 backbone on 0.16 m voxels, BEV output at the backbone's resolution) 65 % of the world's cars, 93 % of
 its pedestrians and 86 % of its cyclists had no positive anchor at all, and a typical pedestrian's
-best anchor (BEV IoU 0.17) sat below the negative threshold: the cause of SECOND's near-zero
-Pedestrian/Cyclist AP on this world. The oracle here is brute force: the BEV IoU of every box with
-every anchor of the head's map, boxes taken straight from the scene sampler (no labelling, no
-assigner code).
+best anchor (BEV IoU 0.17) sat below the negative threshold — a suspect for SECOND's weak
+Pedestrian/Cyclist AP on this world (not yet shown to be the cause: see below). The oracle here is
+brute force: the BEV IoU of every box with every anchor of the head's map, boxes taken straight from
+the scene sampler (no labelling, no assigner code).
 
 Not fixed in the shipped configs yet: upsampling the BEV output 2x (0.64 m anchors, +20 % step time)
 or 4x (0.32 m, +85 %) gave SECOND 0.73 and 2.48 Car moderate 3D AP after a 600-step schedule against

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -142,18 +143,16 @@ def test_bev_backbone_upsampled_output():
     with torch.no_grad():
         out = BaseBEVBackbone(4, cfg).eval()(torch.randn(1, 4, 6, 10))
     assert out.shape == (1, 16, 12, 20)
-    from fractions import Fraction
     assert BEVBackboneConfig(layer_strides=(2, 2, 2), upsample_strides=(1, 2, 4), layer_nums=(0, 0, 0),
                              num_filters=(4, 4, 4), num_upsample_filters=(4, 4, 4)).output_scale == Fraction(1, 2)
     with pytest.raises(ValueError, match="one resolution"):
         BEVBackboneConfig(upsample_strides=(2, 2))
 
-    base = KITTI
-    fine = dataclasses.replace(base, bev=dataclasses.replace(base.bev, upsample_strides=(2, 4)),
-                               head=dataclasses.replace(base.head, feature_map_stride=4))
+    fine = dataclasses.replace(KITTI, bev=dataclasses.replace(KITTI.bev, upsample_strides=(2, 4)),
+                               head=dataclasses.replace(KITTI.head, feature_map_stride=4))
     assert fine.head.feature_map_stride == 4
     with pytest.raises(ValueError, match="gives stride 4, got 8"):
-        dataclasses.replace(base, bev=fine.bev)
+        dataclasses.replace(KITTI, bev=fine.bev)
 
 
 def test_voxel_centres_by_hand():
