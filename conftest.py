@@ -37,7 +37,45 @@ def _cuda_available() -> bool:
     return torch.cuda.is_available()
 
 
+def _heavy_minutes(item) -> float:
+    mark = item.get_closest_marker("heavy")
+    return float(mark.kwargs.get("minutes", 0.0)) if mark else 0.0
+
+
+def heavy_first(items: list, workers: int) -> list:
+    """``items`` reordered so that each of the first ``workers`` ``heavy`` tests (longest first) opens
+    the block of tests that xdist's ``worksteal`` scheduler hands one worker at the start (it splits the
+    collection into ``workers`` contiguous blocks, the first ``n // workers`` items to the first worker,
+    and so on; an idle worker later steals from the end of a busy one's block). Further heavy tests go
+    right after those, round-robin. Without this the longest test could start last on a worker and
+    alone decide the suite's wall time. The other items keep their order."""
+    heavy = sorted((it for it in items if _heavy_minutes(it) > 0), key=_heavy_minutes, reverse=True)
+    if workers < 2 or not heavy:
+        return list(items)
+    heavy_ids = {id(it) for it in heavy}
+    rest = [it for it in items if id(it) not in heavy_ids]
+    n = len(items)
+    sizes, left = [], n
+    for k in range(workers):  # the block sizes of WorkStealingScheduling.check_schedule
+        size = left // (workers - k)
+        sizes.append(size)
+        left -= size
+    blocks: list[list] = [[] for _ in range(workers)]
+    for i, it in enumerate(heavy):
+        blocks[i % workers].append(it)
+    out: list = []
+    for k in range(workers):
+        out += blocks[k]
+        take = max(0, sizes[k] - len(blocks[k]))
+        out += rest[:take]
+        rest = rest[take:]
+    return out + rest
+
+
 def pytest_collection_modifyitems(config, items):
+    # under xdist (each worker collects; every worker computes the same order, as xdist requires)
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        items[:] = heavy_first(items, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
     if _cuda_available():
         return
     skip = pytest.mark.skip(reason="needs a CUDA GPU")
