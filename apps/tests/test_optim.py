@@ -40,3 +40,45 @@ def test_bad_config_is_rejected():
         OptimConfig(lr=0)
     with pytest.raises(ValueError, match="total_steps"):
         build_optimizer([torch.nn.Parameter(torch.zeros(1))], OptimConfig(), 0)
+
+
+def _adamw_by_hand(p0, grads, lrs, beta1s, beta2, wd, eps=1e-8):
+    """AdamW written out in float64 (Loshchilov & Hutter, decoupled decay; torch's bias correction)."""
+    p = p0.double().clone()
+    m = torch.zeros_like(p)
+    v = torch.zeros_like(p)
+    for t, (g, lr, b1) in enumerate(zip(grads, lrs, beta1s, strict=True), start=1):
+        g = g.double()
+        p = p * (1 - lr * wd)
+        m = b1 * m + (1 - b1) * g
+        v = beta2 * v + (1 - beta2) * g * g
+        m_hat = m / (1 - b1**t)
+        v_hat = v / (1 - beta2**t)
+        p = p - lr * m_hat / (v_hat.sqrt() + eps)
+    return p
+
+
+def test_the_step_is_fused_on_cpu_and_equals_adamw_by_hand():
+    """build_optimizer takes torch's fused AdamW for CPU parameters; 30 steps under the one-cycle
+    schedule (betas moving every step) land where AdamW written out by hand does."""
+    cfg = OptimConfig(lr=0.05, weight_decay=0.1)
+    gen = torch.Generator().manual_seed(0)
+    p0 = torch.randn(2, 7, generator=gen)
+    grads = [torch.randn(2, 7, generator=gen) for _ in range(30)]
+    p = torch.nn.Parameter(p0.clone())
+    opt, sched = build_optimizer([p], cfg, 30)
+    assert opt.defaults["fused"] is True
+    lrs, beta1s = [], []
+    for g in grads:
+        lrs.append(opt.param_groups[0]["lr"])
+        beta1s.append(opt.param_groups[0]["betas"][0])
+        p.grad = g.clone()
+        opt.step()
+        sched.step()
+    want = _adamw_by_hand(p0, grads, lrs, beta1s, 0.99, cfg.weight_decay)
+    torch.testing.assert_close(p.detach().double(), want, rtol=1e-5, atol=1e-6)
+    # param-group dicts too, and a parameter fused AdamW cannot take falls back to the loop
+    opt2, _ = build_optimizer([{"params": [torch.nn.Parameter(torch.zeros(2))]}], cfg, 5)
+    assert opt2.defaults["fused"] is True
+    opt3, _ = build_optimizer([torch.nn.Parameter(torch.zeros(2, device="meta"))], cfg, 5)
+    assert not opt3.defaults["fused"]

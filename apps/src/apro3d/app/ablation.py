@@ -267,12 +267,13 @@ def _seconds_per_step(cfg, dataset, device, steps: int = 3) -> float:
     import torch
 
     from .experiment import build_model, collate_for_model, model_loss
+    from .optim import build_optimizer
 
     rng_state = torch.get_rng_state()
     try:
         model = build_model(cfg.model).to(device)
         model.train()
-        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+        opt = build_optimizer(model.parameters(), cfg.optim, steps)[0]  # the training run's step
         times = []
         for k in range(steps):
             idx = [(cfg.train.batch_size * k + j) % len(dataset) for j in range(cfg.train.batch_size)]

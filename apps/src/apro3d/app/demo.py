@@ -34,6 +34,7 @@ from .experiment import (
     load_config,
     model_loss,
 )
+from .optim import build_optimizer
 from .precise_bn import recalibrate_batchnorm
 from .render import render_bev
 from .trainer import Trainer
@@ -63,7 +64,7 @@ def _seconds_per_step(cfg, dataset, steps: int = 3) -> float:
     torch.manual_seed(cfg.train.seed)
     model = build_model(cfg.model)
     model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = build_optimizer(model.parameters(), cfg.optim, steps)[0]  # the training run's step
     times = []
     for k in range(steps):
         idx = [(2 * k + j) % len(dataset) for j in range(cfg.train.batch_size)]
