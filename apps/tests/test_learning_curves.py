@@ -95,6 +95,12 @@ def test_report_means_stds_flatness_and_plateau_against_hand_values(tmp_path):
     # Pedestrian grows by steps/4: 10, 20, 40 over the last three -> not flat
     ped = curve["stages"]["final"]["Pedestrian/3d"]
     assert ped["flat"] is False and ped["plateau"] is None and ped["spread"] == pytest.approx(30.0)
+    assert c3["learning"] is True and ped["learning"] is True
+    # Cyclist is 0.00 at every budget: the same value three times, but a class never learned, not a
+    # plateau at zero
+    cyc = curve["stages"]["final"]["Cyclist/3d"]
+    assert cyc["spread"] == 0.0 and cyc["flat"] is False and cyc["learning"] is False and cyc["plateau"] is None
+    assert smallest_budget_reaching(report, "a", 0.9, metric="Cyclist/3d") is None
     # BEV = 3D + 5 in these files; the first stage = final - 10
     assert curve["stages"]["final"]["Car/bev"]["points"][0]["mean"] == pytest.approx(25.0)
     assert curve["stages"]["first_stage"]["Car/3d"]["points"][1]["mean"] == pytest.approx(50.0)
@@ -107,6 +113,7 @@ def test_report_means_stds_flatness_and_plateau_against_hand_values(tmp_path):
         smallest_budget_reaching(report, "b")
     md = format_curves_markdown(report)
     assert "apro3d curves x" in md and "**not flat** (last three spread 30.00)" in md
+    assert "**not learning** (last three all below 1 AP)" in md
     assert "| Car 3D mod. | 20.00 ± 2.83 (2) |" in md
     paths = write_curve_report(tmp_path, report)
     assert json.loads(paths["json"].read_text())["curves"][0]["name"] == "a"

@@ -13,8 +13,9 @@ same ``--resume`` rules apply. After every run the report is rewritten: ``OUT/cu
 steps, log scale, one panel per class).
 
 A curve is *flat* when the means of its last three budgets lie within ``FLAT_AP`` (1 AP point) of
-each other; its plateau is then their mean. A curve with fewer than three scored budgets is not
-judged. Runs are ordered seed by seed, budgets ascending, so a whole one-seed curve comes first.
+each other and do not all lie below ``FLAT_AP``; its plateau is then their mean. Three budgets all
+under 1 AP are a class the detector has not started to learn (``learning: False``), not a plateau at
+zero. A curve with fewer than three scored budgets is not judged. Runs are ordered seed by seed, budgets ascending, so a whole one-seed curve comes first.
 """
 
 from __future__ import annotations
@@ -203,9 +204,10 @@ def _flat(points: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     last = scored[-3:]
     means = [p["mean"] for p in last]
     spread = max(means) - min(means)
-    flat = spread <= FLAT_AP + 1e-9
+    learning = max(means) >= FLAT_AP
+    flat = learning and spread <= FLAT_AP + 1e-9
     return {"flat": flat, "plateau": math.fsum(means) / 3 if flat else None, "spread": spread,
-            "judged_on": [p["steps"] for p in last]}
+            "learning": learning, "judged_on": [p["steps"] for p in last]}
 
 
 def build_curve_report(out: str | os.PathLike, names: Sequence[str], steps: Sequence[int], seeds: Sequence[int],
@@ -277,6 +279,8 @@ def _verdict(curve: Mapping[str, Any]) -> str:
         return "not judged (< 3 budgets scored)"
     if curve["flat"]:
         return f"flat (spread {curve['spread']:.2f}), plateau {curve['plateau']:.2f}"
+    if not curve.get("learning", True):
+        return f"**not learning** (last three all below {FLAT_AP:g} AP)"
     return f"**not flat** (last three spread {curve['spread']:.2f})"
 
 
