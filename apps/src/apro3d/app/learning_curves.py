@@ -15,7 +15,8 @@ steps, log scale, one panel per class).
 A curve is *flat* when the means of its last three budgets lie within ``FLAT_AP`` (1 AP point) of
 each other and do not all lie below ``FLAT_AP``; its plateau is then their mean. Three budgets all
 under 1 AP are a class the detector has not started to learn (``learning: False``), not a plateau at
-zero. A curve with fewer than three scored budgets is not judged. Runs are ordered seed by seed, budgets ascending, so a whole one-seed curve comes first.
+zero. A curve with fewer than three scored budgets is not judged. Runs are ordered seed by seed,
+budgets ascending, so a whole one-seed curve comes first.
 """
 
 from __future__ import annotations
