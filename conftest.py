@@ -43,26 +43,30 @@ def _heavy_minutes(item) -> float:
 
 
 def heavy_first(items: list, workers: int) -> list:
-    """``items`` reordered so that each of the first ``workers`` ``heavy`` tests (longest first) opens
-    the block of tests that xdist's ``worksteal`` scheduler hands one worker at the start (it splits the
-    collection into ``workers`` contiguous blocks, the first ``n // workers`` items to the first worker,
-    and so on; an idle worker later steals from the end of a busy one's block). Further heavy tests go
-    right after those, round-robin. Without this the longest test could start last on a worker and
-    alone decide the suite's wall time. The other items keep their order."""
+    """``items`` reordered so that the ``heavy`` tests open the blocks of tests that xdist's
+    ``worksteal`` scheduler hands the workers at the start (it splits the collection into ``workers``
+    contiguous blocks, the first ``n // workers`` items to the first worker, and so on; an idle worker
+    later steals from the end of a busy one's block). Longest first, each heavy test goes to the
+    block with the fewest heavy minutes so far (longest-processing-time assignment), so the longest
+    test has a worker of its own and the others share the remaining ones. Without this the longest
+    test could start last on a worker and alone decide the suite's wall time. The other items keep
+    their order."""
     heavy = sorted((it for it in items if _heavy_minutes(it) > 0), key=_heavy_minutes, reverse=True)
     if workers < 2 or not heavy:
         return list(items)
     heavy_ids = {id(it) for it in heavy}
     rest = [it for it in items if id(it) not in heavy_ids]
-    n = len(items)
-    sizes, left = [], n
+    sizes, left = [], len(items)
     for k in range(workers):  # the block sizes of WorkStealingScheduling.check_schedule
         size = left // (workers - k)
         sizes.append(size)
         left -= size
     blocks: list[list] = [[] for _ in range(workers)]
-    for i, it in enumerate(heavy):
-        blocks[i % workers].append(it)
+    load = [0.0] * workers
+    for it in heavy:
+        k = min(range(workers), key=lambda j: (load[j], j))
+        blocks[k].append(it)
+        load[k] += _heavy_minutes(it)
     out: list = []
     for k in range(workers):
         out += blocks[k]

@@ -45,7 +45,7 @@ class _Node:
         self.shutting_down = True
 
 
-def _first_tests(order: list[_Item], workers: int) -> list[str]:
+def _blocks(order: list[_Item], workers: int) -> list[list[str]]:
     config = SimpleNamespace(getvalue=lambda name: [f"{workers}*popen"] if name == "tx" else None)
     sched = WorkStealingScheduling(config)
     nodes = [_Node(k) for k in range(workers)]
@@ -55,7 +55,11 @@ def _first_tests(order: list[_Item], workers: int) -> list[str]:
     for node in nodes:
         sched.add_node_collection(node, ids)
     sched.schedule()
-    return [ids[node.sent[0]] for node in nodes]
+    return [[ids[i] for i in node.sent] for node in nodes]
+
+
+def _first_tests(order: list[_Item], workers: int) -> list[str]:
+    return [block[0] for block in _blocks(order, workers)]
 
 
 @pytest.mark.parametrize("workers", [2, 3, 4])
@@ -75,6 +79,22 @@ def test_each_worker_starts_with_one_of_the_longest(workers, n):
     assert before != longest  # the collection order alone did not do it
     light = [it.nodeid for it in items if not it.nodeid.startswith("heavy")]
     assert [it.nodeid for it in order if not it.nodeid.startswith("heavy")] == light
+
+
+def test_the_longest_test_gets_a_worker_to_itself_and_the_others_share():
+    """Longest-processing-time assignment: with 19, 13, 2.6 and 1.8 minutes on two workers the 19-minute
+    test's worker gets no other heavy test (13 + 2.6 + 1.8 = 17.4 < 19); on three workers the third
+    one takes 2.6 and then 1.8."""
+    items = [_Item(f"t{i}") for i in range(60)]
+    for pos, m in {5: 1.8, 17: 19.0, 33: 2.6, 50: 13.0}.items():
+        items[pos] = _Item(f"heavy{m}", m)
+
+    def heavy_per_worker(workers):
+        return [[t for t in block if t.startswith("heavy")]
+                for block in _blocks(root_conftest.heavy_first(items, workers), workers)]
+
+    assert heavy_per_worker(2) == [["heavy19.0"], ["heavy13.0", "heavy2.6", "heavy1.8"]]
+    assert heavy_per_worker(3) == [["heavy19.0"], ["heavy13.0"], ["heavy2.6", "heavy1.8"]]
 
 
 def test_one_worker_or_no_heavy_test_keeps_the_order():

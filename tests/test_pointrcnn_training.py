@@ -119,7 +119,7 @@ def _recall(frame_boxes, gt, threshold: float, iou=iou_3d) -> tuple[float, list[
 
 
 @pytest.mark.slow
-@pytest.mark.heavy(minutes=13)
+@pytest.mark.heavy(minutes=10.4)
 def test_pointrcnn_overfits_two_frames():
     """PointRCNN (RPN + its own head) trained 350 steps end to end: the loss falls below a quarter of
     its start; OpenPCDet's recall at 0.7 is 1.0 (``recall_roi_0.7`` and ``recall_rcnn_0.7`` of
@@ -184,7 +184,7 @@ def _matched_iou(out, gt):
 
 
 @pytest.mark.slow
-@pytest.mark.heavy(minutes=1.8)
+@pytest.mark.heavy(minutes=2.1)
 def test_pointrcnn_rpn_plus_rfe_refines_its_proposals():
     """PointRCNN's RPN + a small RFE (one source, ``point_features``: 128 channels, 64 points per ROI;
     d_a 32, one sweep; 16 sampled ROIs per frame; auxiliary head off) trained 120 steps end to end:

@@ -84,7 +84,7 @@ def one_torch_thread():
 
 
 @pytest.mark.slow
-@pytest.mark.heavy(minutes=2.6)
+@pytest.mark.heavy(minutes=3.9)
 def test_second_overfits_two_synthetic_frames_to_full_car_recall(one_torch_thread):
     start = time.monotonic()
     torch.manual_seed(0)

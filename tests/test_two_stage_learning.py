@@ -163,7 +163,7 @@ def test_refined_boxes_are_at_least_as_good_as_their_proposals(trained_on_two_fr
 
 
 @pytest.mark.slow
-@pytest.mark.heavy(minutes=19)
+@pytest.mark.heavy(minutes=19.8)
 def test_refinement_improves_held_out_proposals(tmp_path):
     """The refinement the issue asks for, measured where it means something: SECOND + RFE
     (``configs/synthetic/apro3d.yaml``, the CPU-sized recipe, one-cycle schedule of 480 steps)
