@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -26,11 +27,21 @@ import torch
 WORKER = Path(__file__).with_name("_ddp_model_worker.py")
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @pytest.mark.slow
 def test_two_ranks_on_the_real_model_hold_identical_weights_and_match_the_oracle(tmp_path, tiny_world):
     data = tiny_world
     ddp, oracle = tmp_path / "ddp", tmp_path / "oracle"
-    for args in ([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+    # a static rendezvous on the loopback address, not --standalone: that one rendezvouses on the
+    # machine's hostname and waits forever where the hostname does not resolve (a chroot, a container
+    # without it in /etc/hosts: measured in the Debian root of tools/fresh_machine.sh)
+    for args in ([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                  "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
                   str(WORKER), "ddp", str(ddp), str(data)],
                  [sys.executable, str(WORKER), "oracle", str(oracle), str(data)]):
         out = subprocess.run(args, capture_output=True, text=True, timeout=600)
