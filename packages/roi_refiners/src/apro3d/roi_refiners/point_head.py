@@ -21,7 +21,7 @@ from apro3d.box_ops.structures import FeatureSpec, GroundTruth, PointFeatures
 
 from .losses import smooth_l1
 
-__all__ = ["AuxiliaryPointHeadConfig", "AuxiliaryPointHead", "sigmoid_focal_loss"]
+__all__ = ["AuxiliaryPointHeadConfig", "AuxiliaryPointHead", "branch_on_rows", "sigmoid_focal_loss"]
 
 
 @dataclass(frozen=True)
@@ -63,6 +63,52 @@ def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float, gamma: flo
     return alpha_w * pt.pow(gamma) * bce
 
 
+def _moments(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Column means (C,) and biased covariance (C, C) of the rows of x (N, C)."""
+    mean = x.mean(0)
+    xc = x - mean
+    return mean, (xc.T @ xc) / x.shape[0]
+
+
+def branch_on_rows(branch: nn.Sequential, x: Tensor, index: Tensor, moments: tuple[Tensor, Tensor]) -> Tensor:
+    """``branch(x)[index]`` for a ``Linear, BatchNorm1d, activation, Linear`` branch, computing only
+    the rows ``index``.
+
+    In training the BatchNorm's statistics are still those of *all* rows of x, taken from x's
+    moments (``moments = (mean, covariance)`` of x, shared by every branch on the same x): the
+    pre-activation h = x Wᵀ + b has mean ``mean Wᵀ + b`` and variance ``diag(W Σ Wᵀ)``; the running
+    statistics are updated as ``nn.BatchNorm1d`` updates them. Gradients reach every row of x
+    through the moments. In eval the rows are independent and only ``index`` is computed.
+    x: (N, C); index: (K,) int64. Returns (K, C_out).
+    """
+    l1, bn, act, l2 = branch
+    sub = x.index_select(0, index)
+    if not (bn.training or bn.running_mean is None):
+        return branch(sub)
+    if moments[0] is None:
+        raise ValueError("moments: expected x's (mean, covariance) for a BatchNorm on batch statistics, got None")
+    n = x.shape[0]
+    if n <= 1:
+        raise ValueError(f"Expected more than 1 value per channel when training, got input size {n}")
+    mean_x, cov_x = moments
+    w = l1.weight
+    mean = mean_x @ w.T if l1.bias is None else torch.addmv(l1.bias, w, mean_x)
+    var = ((w @ cov_x) * w).sum(1).clamp_min(0.0)  # biased; >= 0 up to rounding
+    h = l1(sub)
+    scale = torch.rsqrt(var + bn.eps)
+    if bn.weight is not None:
+        scale = scale * bn.weight
+    shift = -mean * scale if bn.bias is None else bn.bias - mean * scale
+    out = l2(act(torch.addcmul(shift, h, scale)))
+    if bn.training and bn.track_running_stats:
+        with torch.no_grad():
+            bn.num_batches_tracked.add_(1)
+            f = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+            bn.running_mean.mul_(1.0 - f).add_(mean.detach(), alpha=f)
+            bn.running_var.mul_(1.0 - f).add_(var.detach() * (n / (n - 1)), alpha=f)
+    return out
+
+
 def _branch(c_in: int, hidden: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(
         nn.Linear(c_in, hidden, bias=False),
@@ -83,22 +129,25 @@ class AuxiliaryPointHead(nn.Module):
         self.center = _branch(cfg.unified_dim, cfg.hidden, 3)
         self.coder = PointResidualCoder(mean_sizes=cfg.mean_sizes, use_mean_size=True)
 
-    def predict(self, features: dict[str, PointFeatures]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        """xyz (N, 3), batch_index (N,), cls logits (N,), part logits (N, 3), centre codes (N, 3) of all
-        points of all sources."""
+    def point_rows(self, features: dict[str, PointFeatures]) -> tuple[Tensor, Tensor, Tensor]:
+        """xyz (N, 3), batch_index (N,) and projected features (N, unified_dim) of all points of all
+        sources."""
         xyz, bi, feats = [], [], []
         for (name, _), proj in zip(self.config.sources, self.projections, strict=True):
             f = features[name]
             xyz.append(f.xyz)
             bi.append(f.batch_index)
             feats.append(proj(f.features))
-        x = torch.cat(feats)
-        return torch.cat(xyz), torch.cat(bi), self.cls(x).squeeze(-1), self.part(x), self.center(x)
+        return torch.cat(xyz), torch.cat(bi), torch.cat(feats)
+
+    def predict(self, features: dict[str, PointFeatures]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """xyz (N, 3), batch_index (N,), cls logits (N,), part logits (N, 3), centre codes (N, 3) of all
+        points of all sources."""
+        xyz, bi, x = self.point_rows(features)
+        return xyz, bi, self.cls(x).squeeze(-1), self.part(x), self.center(x)
 
     @torch.no_grad()
-    def targets(
-        self, xyz: Tensor, batch_index: Tensor, gt: GroundTruth
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def targets(self, xyz: Tensor, batch_index: Tensor, gt: GroundTruth) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """fg (N,) bool, ignore (N,) bool, part targets (N, 3), centre targets (N, 3) (zero off fg)."""
         n = xyz.shape[0]
         fg = torch.zeros(n, dtype=torch.bool, device=xyz.device)
@@ -129,17 +178,22 @@ class AuxiliaryPointHead(nn.Module):
     def forward(self, features: dict[str, PointFeatures], gt: GroundTruth) -> dict[str, Tensor]:
         """The three auxiliary losses ``aux_cls``, ``aux_part``, ``aux_center``."""
         cfg = self.config
-        xyz, bi, cls, part, center = self.predict(features)
+        xyz, bi, x = self.point_rows(features)
+        cls = self.cls(x).squeeze(-1)
         fg, ignore, part_t, center_t = self.targets(xyz.detach(), bi, gt)
         n_pos = max(int(fg.sum()), 1)
         weights = (~ignore).to(cls.dtype) / n_pos
-        loss_cls = (
-            sigmoid_focal_loss(cls, fg.to(cls.dtype), cfg.focal_alpha, cfg.focal_gamma) * weights
-        ).sum()
-        fgw = fg.to(cls.dtype)
-        bce = F.binary_cross_entropy_with_logits(part, part_t.clamp(0.0, 1.0), reduction="none")
-        loss_part = (bce.sum(-1) * fgw).sum() / (3 * n_pos)
-        loss_center = (smooth_l1(center - center_t, cfg.smooth_l1_beta).sum(-1) * fgw).sum() / n_pos
+        loss_cls = (sigmoid_focal_loss(cls, fg.to(cls.dtype), cfg.focal_alpha, cfg.focal_gamma) * weights).sum()
+        # the part and centre losses read foreground points only: those branches run on them alone
+        # (their BatchNorm statistics still come from all points, as in the official head)
+        idx = fg.nonzero().view(-1)
+        batch_stats = any(b[1].training or b[1].running_mean is None for b in (self.part, self.center))
+        moments = _moments(x) if batch_stats else (None, None)
+        part = branch_on_rows(self.part, x, idx, moments)
+        center = branch_on_rows(self.center, x, idx, moments)
+        bce = F.binary_cross_entropy_with_logits(part, part_t[idx].clamp(0.0, 1.0), reduction="none")
+        loss_part = bce.sum() / (3 * n_pos)
+        loss_center = smooth_l1(center - center_t[idx], cfg.smooth_l1_beta).sum() / n_pos
         return {
             "aux_cls": loss_cls * cfg.cls_weight,
             "aux_part": loss_part * cfg.part_weight,
