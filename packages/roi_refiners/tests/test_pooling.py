@@ -104,6 +104,36 @@ def test_pooling_matches_brute_force_property(seed, m, b):
     check_against_brute_force(xyz, bi, rois, frame, m, b)
 
 
+def test_points_at_the_corners_are_pooled_as_brute_force_says():
+    """Points a hair inside and outside each enlarged ROI's BEV corners, where a point's distance to the
+    centre is the half diagonal: the kernel's distance pre-test must not drop the inside ones."""
+    g = torch.Generator().manual_seed(7)
+    rois = torch.cat(
+        [
+            torch.rand(6, 3, generator=g, dtype=torch.float64) * 20 - 10,
+            0.3 + torch.rand(6, 3, generator=g, dtype=torch.float64) * 4,
+            (torch.rand(6, 1, generator=g, dtype=torch.float64) - 0.5) * 7,
+        ],
+        1,
+    )
+    pts = []
+    for roi in rois.tolist():
+        x, y, z, dx, dy, _, h = roi
+        hx, hy = (dx + EXTRA[0]) / 2, (dy + EXTRA[1]) / 2
+        c, s = math.cos(h), math.sin(h)
+        for sx, sy in [(1, 1), (1, -1), (-1, 1), (-1, -1)]:
+            for f in (1 - 1e-9, 1 - 1e-12, 1 + 1e-12, 1 + 1e-9):
+                lx, ly = sx * hx * f, sy * hy * f
+                pts.append([x + lx * c - ly * s, y + lx * s + ly * c, z])
+    xyz = torch.tensor(pts, dtype=torch.float64)
+    bi = torch.zeros(len(pts), dtype=torch.int64)
+    frame = torch.zeros(6, dtype=torch.int64)
+    ref = brute_force(xyz.numpy(), bi.numpy(), rois.numpy(), frame.numpy(), 40, EXTRA)
+    assert all(want is not None for want in ref)
+    assert sum(len(set(w)) for w in ref) >= 6 * 4  # the 1 - 1e-9 corners at least
+    check_against_brute_force(xyz, bi, rois, frame, 40, 1)
+
+
 def test_counts_agree_with_box_ops_points_in_boxes():
     xyz, bi, rois, frame = scene(3, n=400, b=1, r=8)
     frame = torch.zeros_like(frame)

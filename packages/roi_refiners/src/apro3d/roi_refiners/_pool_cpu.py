@@ -38,8 +38,16 @@ def pool_indices_cpu(xyz, frame_start, boxes, box_frame, num_samples, out_idx, o
         hz = np.float64(boxes[r, 5]) / 2.0
         cosa = math.cos(np.float64(boxes[r, 6]))
         sina = math.sin(np.float64(boxes[r, 6]))
+        # a point inside has |lx| < hx and |ly| < hy, so its BEV distance to the centre is below the
+        # half diagonal (the rotation keeps lengths); points beyond it, padded far past rounding,
+        # skip the exact test. Same result, most points of a frame rejected in 2 multiply-adds.
+        reach2 = (hx * hx + hy * hy) * (1.0 + 1e-9) + 1e-12
         cnt = 0
         for j in range(frame_start[b], frame_start[b + 1]):
+            dx = np.float64(xyz[j, 0]) - cx
+            dy = np.float64(xyz[j, 1]) - cy
+            if dx * dx + dy * dy > reach2:
+                continue
             if _inside(
                 np.float64(xyz[j, 0]),
                 np.float64(xyz[j, 1]),
