@@ -148,14 +148,16 @@ def pool_points(
     counts = torch.bincount(bi, minlength=batch_size)
     frame_start = torch.zeros(batch_size + 1, dtype=torch.int64, device=dev)
     frame_start[1:] = torch.cumsum(counts, 0)
-    xyz_sorted = points.xyz[order]
+    xyz_sorted = points.xyz.detach().index_select(0, order)
     enlarged = rois[:, :7].detach().clone()
     enlarged[:, 3:6] += torch.tensor(extra_width, dtype=rois.dtype, device=dev)
     idx, count = pool_point_indices(xyz_sorted, frame_start, enlarged, roi_frame, num_samples)
-    src = order[idx]  # (R, M) indices into the original points
+    src = order.index_select(0, idx.view(-1))  # (R * M,) indices into the original points
+    r = rois.shape[0]
     feats = points.features.detach() if detach else points.features
-    pooled_xyz = points.xyz.detach()[src].to(rois.dtype)
-    pooled_feat = feats[src]
+    # index_select on flat indices: the same rows as advanced indexing, several times faster on CPU
+    pooled_xyz = points.xyz.detach().index_select(0, src).view(r, num_samples, 3).to(rois.dtype)
+    pooled_feat = feats.index_select(0, src).view(r, num_samples, feats.shape[1])
     empty = count == 0
     keep = (~empty).to(pooled_feat.dtype).view(-1, 1, 1)
     canon = points_to_box_frame(pooled_xyz, rois[:, :7].detach()) * keep.to(pooled_xyz.dtype)

@@ -135,9 +135,10 @@ def distinct_rows(
     slot = torch.arange(roi.shape[0], device=feats.device) - first.index_select(0, roi)
     period = distinct.index_select(0, roi)
     weight = torch.div(m - 1 - slot, period, rounding_mode="floor") + 1
+    flat = roi * m + slot  # flat index_select: the rows of feats[roi, slot], several times faster on CPU
     return PointRows(
-        features=feats[roi, slot],
-        position=None if position is None else position[roi, slot],
+        features=feats.reshape(r * m, -1).index_select(0, flat),
+        position=None if position is None else position.reshape(r * m, -1).index_select(0, flat),
         roi=roi,
         weight=weight.to(feats.dtype),
         num_rois=r,
