@@ -20,6 +20,7 @@ from apro3d.box_ops import PointResidualCoder, points_in_boxes, points_to_box_fr
 from apro3d.box_ops.structures import FeatureSpec, GroundTruth, PointFeatures
 
 from .losses import smooth_l1
+from .point_rows import update_running_stats, uses_batch_stats
 
 __all__ = ["AuxiliaryPointHeadConfig", "AuxiliaryPointHead", "branch_on_rows", "sigmoid_focal_loss"]
 
@@ -83,7 +84,7 @@ def branch_on_rows(branch: nn.Sequential, x: Tensor, index: Tensor, moments: tup
     """
     l1, bn, act, l2 = branch
     sub = x.index_select(0, index)
-    if not (bn.training or bn.running_mean is None):
+    if not uses_batch_stats(bn):
         return branch(sub)
     if moments[0] is None:
         raise ValueError("moments: expected x's (mean, covariance) for a BatchNorm on batch statistics, got None")
@@ -100,12 +101,7 @@ def branch_on_rows(branch: nn.Sequential, x: Tensor, index: Tensor, moments: tup
         scale = scale * bn.weight
     shift = -mean * scale if bn.bias is None else bn.bias - mean * scale
     out = l2(act(torch.addcmul(shift, h, scale)))
-    if bn.training and bn.track_running_stats:
-        with torch.no_grad():
-            bn.num_batches_tracked.add_(1)
-            f = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-            bn.running_mean.mul_(1.0 - f).add_(mean.detach(), alpha=f)
-            bn.running_var.mul_(1.0 - f).add_(var.detach() * (n / (n - 1)), alpha=f)
+    update_running_stats(bn, mean, var, n)
     return out
 
 
@@ -187,7 +183,7 @@ class AuxiliaryPointHead(nn.Module):
         # the part and centre losses read foreground points only: those branches run on them alone
         # (their BatchNorm statistics still come from all points, as in the official head)
         idx = fg.nonzero().view(-1)
-        batch_stats = any(b[1].training or b[1].running_mean is None for b in (self.part, self.center))
+        batch_stats = uses_batch_stats(self.part[1]) or uses_batch_stats(self.center[1])
         moments = _moments(x) if batch_stats else (None, None)
         part = branch_on_rows(self.part, x, idx, moments)
         center = branch_on_rows(self.center, x, idx, moments)

@@ -163,8 +163,7 @@ def bn_act_linear(
     running statistics are updated as ``nn.BatchNorm1d`` updates them; in eval the BatchNorm is
     folded into ``w1``.
     """
-    use_batch = bn.training or bn.running_mean is None
-    if not use_batch:
+    if not uses_batch_stats(bn):
         scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
         shift = bn.bias - bn.running_mean * scale
         pre = torch.addmm(shift, x, (w1 * scale.unsqueeze(1)).T)
@@ -178,13 +177,24 @@ def bn_act_linear(
     if roi_term is not None:
         y = _add_per_roi(y, roi_term, rows)
     out, mean, var = _BatchNormActLinear.apply(y, rows.weight, n, bn.weight, bn.bias, w2, bn.eps, act)
+    update_running_stats(bn, mean, var, n)
+    return out
+
+
+def uses_batch_stats(bn: nn.BatchNorm1d) -> bool:
+    """Whether ``bn`` normalises with the batch's statistics (training, or no running statistics)."""
+    return bn.training or bn.running_mean is None
+
+
+def update_running_stats(bn: nn.BatchNorm1d, mean: Tensor, var: Tensor, n: int) -> None:
+    """``nn.BatchNorm1d``'s update of its running statistics from a batch of n rows with per-column
+    ``mean`` and biased ``var`` (nothing in eval or without running statistics)."""
     if bn.training and bn.track_running_stats:
         with torch.no_grad():
             bn.num_batches_tracked.add_(1)
             f = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-            bn.running_mean.mul_(1.0 - f).add_(mean, alpha=f)
-            bn.running_var.mul_(1.0 - f).add_(var * (n / (n - 1)), alpha=f)
-    return out
+            bn.running_mean.mul_(1.0 - f).add_(mean.detach(), alpha=f)
+            bn.running_var.mul_(1.0 - f).add_(var.detach() * (n / (n - 1)), alpha=f)
 
 
 def position_mlp(mlp: nn.Sequential, rows: PointRows) -> Tensor:
