@@ -16,7 +16,13 @@ from torch import nn
 
 from apro3d.roi_refiners import PoolSource, RoiFeatureEncoder
 from apro3d.roi_refiners.attention_module import AttentionModule
-from apro3d.roi_refiners.point_rows import PointRows, bn_act_linear, dense_rows, segment_softmax_sum
+from apro3d.roi_refiners.point_rows import (
+    PointRows,
+    bn_act_linear,
+    dense_rows,
+    narrow_bn_act_linear,
+    segment_softmax_sum,
+)
 from apro3d.roi_refiners.pooling import PooledPoints
 from apro3d.roi_refiners.position_encoding import position_mlp_input, position_mlp_terms
 from apro3d.roi_refiners.roi_feature_encoder import distinct_rows
@@ -278,3 +284,65 @@ def test_compact_position_terms_equal_the_full_input(mode):
     out_b.square().sum().backward()
     for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
         torch.testing.assert_close(pb.grad, pa.grad, rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("act", ["relu", "gelu"])
+@pytest.mark.parametrize("weighted", [False, True])
+def test_narrow_bn_act_linear_equals_torch_modules_on_repeated_rows(act, weighted):
+    # oracle: nn.Sequential on the dense rows (every distinct row repeated by its multiplicity), in
+    # float64: values, gradients of x and of every parameter, running statistics; then eval
+    g = torch.Generator().manual_seed(6)
+    n_rows, k = 12, 4
+    x = (torch.randn(n_rows, k, generator=g, dtype=torch.float64) * 3 + 5).requires_grad_(True)
+    rep = torch.randint(1, 4, (n_rows,), generator=g) if weighted else torch.ones(n_rows, dtype=torch.int64)
+    roi = torch.arange(n_rows) // 4
+    rows = PointRows(torch.zeros(n_rows, 1), None, roi, rep.double() if weighted else None, 3, int(rep.sum()),
+                     None)
+    ref = _reference_mlp(k, 9, 5, act)
+    _randomise(ref, g)
+    ours = _reference_mlp(k, 9, 5, act)
+    ours.load_state_dict(ref.state_dict())
+    xd = x.detach().repeat_interleave(rep, 0).requires_grad_(True)
+    want = ref(xd)
+    got = narrow_bn_act_linear(x, ours[0].weight, ours[1], act, ours[3].weight, rows)
+    torch.testing.assert_close(got.repeat_interleave(rep, 0), want, rtol=1e-10, atol=1e-12)
+    up = torch.randn(n_rows, 5, generator=g, dtype=torch.float64)
+    (want * up.repeat_interleave(rep, 0)).sum().backward()
+    (got * up * rep.double().unsqueeze(1)).sum().backward()
+    summed = torch.zeros_like(x).index_add_(0, torch.arange(n_rows).repeat_interleave(rep), xd.grad)
+    torch.testing.assert_close(x.grad, summed, rtol=1e-9, atol=1e-11)
+    for (name, a), b in zip(ref.named_parameters(), ours.parameters(), strict=True):
+        torch.testing.assert_close(b.grad, a.grad, rtol=1e-9, atol=1e-11, msg=name)
+    for a, b in zip(ref.buffers(), ours.buffers(), strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
+    ref.eval()
+    ours.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(
+            narrow_bn_act_linear(x, ours[0].weight, ours[1], act, ours[3].weight, rows), ref(x), rtol=1e-12,
+            atol=1e-12
+        )
+    with pytest.raises(ValueError, match="more than 1 value"):
+        ours.train()
+        narrow_bn_act_linear(x[:1], ours[0].weight, ours[1], act, ours[3].weight, dense_rows(x[:1, None], None))
+
+
+@pytest.mark.parametrize("act", ["relu", "gelu"])
+def test_narrow_bn_act_linear_passes_gradcheck(act):
+    g = torch.Generator().manual_seed(7)
+    roi = torch.tensor([0, 0, 1, 1, 1, 2])
+    weight = torch.tensor([2.0, 1.0, 1.0, 3.0, 1.0, 4.0], dtype=torch.float64)
+    rows = PointRows(torch.zeros(6, 1), None, roi, weight, 3, int(weight.sum()), None)
+    mlp = _reference_mlp(3, 5, 2, act).train()
+    _randomise(mlp, g)
+    x = torch.randn(6, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    bn = mlp[1]
+
+    def f(x, w1, gamma, beta, w2):
+        norm = SimpleNamespace(weight=gamma, bias=beta, eps=bn.eps, training=True, running_mean=None,
+                               track_running_stats=False)
+        out = narrow_bn_act_linear(x, w1, norm, act, w2, rows)
+        return segment_softmax_sum(out, out.unsqueeze(-1) * 0.5 + 1.0, rows)
+
+    params = [p.detach().clone().requires_grad_(True) for p in (mlp[0].weight, bn.weight, bn.bias, mlp[3].weight)]
+    assert torch.autograd.gradcheck(f, (x, *params), eps=1e-6, atol=1e-6)

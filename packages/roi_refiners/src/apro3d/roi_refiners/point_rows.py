@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-__all__ = ["PointRows", "dense_rows", "bn_act_linear", "position_mlp", "segment_softmax_sum"]
+__all__ = ["PointRows", "dense_rows", "bn_act_linear", "narrow_bn_act_linear", "position_mlp", "segment_softmax_sum"]
 
 
 @dataclass(frozen=True)
@@ -62,13 +62,6 @@ def dense_rows(points: Tensor, position: Tensor | None, projection: Tensor | Non
 
 
 # --------------------------------------------------------------------------------------------------
-def _add_per_roi(t: Tensor, per_roi: Tensor, rows: PointRows) -> Tensor:
-    """``t[u] + per_roi[rows.roi[u]]``; t: (U, E), per_roi: (R, E)."""
-    if rows.uniform is not None:
-        return (t.view(rows.num_rois, rows.uniform, -1) + per_roi.unsqueeze(1)).view(t.shape)
-    return t + per_roi.index_select(0, rows.roi)
-
-
 def _act_forward(pre: Tensor, act: str) -> Tensor:
     return torch.relu_(pre) if act == "relu" else torch.nn.functional.gelu(pre)
 
@@ -153,12 +146,10 @@ def bn_act_linear(
     act: str,
     w2: Tensor,
     rows: PointRows,
-    roi_term: Tensor | None = None,
 ) -> Tensor:
-    """``act(bn(x @ w1.T + roi_term[roi])) @ w2.T`` over the dense rows that ``rows`` stands for.
+    """``act(bn(x @ w1.T)) @ w2.T`` over the dense rows that ``rows`` stands for.
 
-    x: (U, C_in); w1: (H, C_in); bn: BatchNorm1d(H); act: ``relu`` or ``gelu``; w2: (C_out, H);
-    roi_term: (R, H) added to every row of an ROI, or None.
+    x: (U, C_in); w1: (H, C_in); bn: BatchNorm1d(H); act: ``relu`` or ``gelu``; w2: (C_out, H).
     In training (or without running statistics) the statistics are those of the dense rows, and the
     running statistics are updated as ``nn.BatchNorm1d`` updates them; in eval the BatchNorm is
     folded into ``w1``.
@@ -167,15 +158,9 @@ def bn_act_linear(
         scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
         shift = bn.bias - bn.running_mean * scale
         pre = torch.addmm(shift, x, (w1 * scale.unsqueeze(1)).T)
-        if roi_term is not None:
-            pre = _add_per_roi(pre, roi_term * scale, rows)
         return _act_forward(pre, act) @ w2.T
-    n = rows.num_dense
-    if n <= 1:
-        raise ValueError(f"Expected more than 1 value per channel when training, got input size {n}")
+    n = _check_batch(rows)
     y = x @ w1.T
-    if roi_term is not None:
-        y = _add_per_roi(y, roi_term, rows)
     out, mean, var = _BatchNormActLinear.apply(y, rows.weight, n, bn.weight, bn.bias, w2, bn.eps, act)
     update_running_stats(bn, mean, var, n)
     return out
@@ -197,15 +182,122 @@ def update_running_stats(bn: nn.BatchNorm1d, mean: Tensor, var: Tensor, n: int) 
             bn.running_var.mul_(1.0 - f).add_(var.detach() * (n / (n - 1)), alpha=f)
 
 
+def _check_batch(rows: PointRows) -> int:
+    n = rows.num_dense
+    if n <= 1:
+        raise ValueError(f"Expected more than 1 value per channel when training, got input size {n}")
+    return n
+
+
+def _weighted_moments(x: Tensor, weight: Tensor | None, n: int) -> tuple[Tensor, Tensor]:
+    """Per-column mean (K,) and biased covariance (K, K) of the dense rows, from the centred rows."""
+    mean = (x.sum(0) if weight is None else weight @ x) / n
+    xc = x - mean
+    xw = xc if weight is None else xc * weight.unsqueeze(1)
+    return mean, (xw.T @ xc) / n
+
+
+class _NarrowLinearBatchNormActLinear(torch.autograd.Function):
+    """``act(BatchNorm_train(x @ w1.T)) @ w2.T`` for an input x (U, K) of few columns (the position
+    MLP's 3 or 30), weighted batch statistics; saves x and (K, K) moments, no (U, H) tensor.
+
+    y = x @ w1.T is linear in x, so its batch statistics follow from x's: mean_y = w1 mean_x and
+    var_y = diag(w1 Σ_x w1ᵀ) (Σ_x the covariance, from the centred rows); BatchNorm's affine map folds
+    into the first matmul, ``pre = x @ (s·w1)ᵀ + (β - mean_y·s)`` with s = γ·rstd; backward recomputes
+    ``pre`` from x (K multiply-adds per value) and reduces every (U, H) product to (H, K) ones.
+    """
+
+    @staticmethod
+    def forward(ctx, x, w1, weight, n, gamma, beta, w2, eps, act):
+        mean_x, cov = _weighted_moments(x, weight, n)
+        mean = w1 @ mean_x
+        var = ((w1 @ cov) * w1).sum(1).clamp_min_(0.0)
+        rstd = torch.rsqrt(var + eps)
+        scale = gamma * rstd
+        pre = torch.addmm(beta - mean * scale, x, (w1 * scale.unsqueeze(1)).T)
+        out = _act_forward(pre, act) @ w2.T
+        ctx.save_for_backward(x, w1, weight, mean_x, cov, rstd, gamma, beta, w2)
+        ctx.n, ctx.act = n, act
+        ctx.mark_non_differentiable(mean, var)
+        return out, mean, var
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out, _gm, _gv):
+        x, w1, weight, mean_x, cov, rstd, gamma, beta, w2 = ctx.saved_tensors
+        n, act = ctx.n, ctx.act
+        scale = gamma * rstd
+        mean = w1 @ mean_x
+        pre = torch.addmm(beta - mean * scale, x, (w1 * scale.unsqueeze(1)).T)
+        dg = grad_out @ w2
+        if act == "relu":
+            dpre = torch.ops.aten.threshold_backward(dg, pre, 0.0)
+            g = pre.relu_()
+        else:
+            dpre = torch.ops.aten.gelu_backward(dg, pre)
+            g = torch.nn.functional.gelu(pre)
+        del dg, pre
+        grad_w2 = grad_out.T @ g if ctx.needs_input_grad[6] else None
+        del g
+        grad_beta = dpre.sum(0)
+        xc = x - mean_x
+        a = dpre.T @ xc  # (H, K): Σ_u dpre_u (x_u - mean_x)ᵀ
+        # Σ dpre·x̂ with x̂ = (y - mean)·rstd = w1 (x - mean_x)·rstd
+        grad_gamma = (a * w1).sum(1) * rstd
+        # dense rows: dy_j = s·(dpre_j - mean(dpre) - x̂_j·mean(dpre·x̂)); a row standing for w copies
+        # gets the sum over them. Then dw1 = Σ dy xᵀ = s·a - s·rstd·grad_gamma·(w1 Σ_x), and
+        # dx = dy @ w1 = dpre @ (s·w1) - w·(s·mean(dpre)) @ w1 - w·(x - mean_x) @ (w1ᵀ (c/n) w1), c = s·rstd·Σ dpre·x̂
+        c = scale * rstd * grad_gamma
+        grad_w1 = None
+        if ctx.needs_input_grad[1]:
+            grad_w1 = a * scale.unsqueeze(1) - (w1 @ cov) * c.unsqueeze(1)
+        grad_x = None
+        if ctx.needs_input_grad[0]:
+            per_row = torch.addmm((scale * grad_beta / n) @ w1, xc, w1.T @ (w1 * (c / n).unsqueeze(1)))
+            if weight is not None:
+                per_row.mul_(weight.unsqueeze(1))
+            grad_x = torch.addmm(per_row.neg_(), dpre, w1 * scale.unsqueeze(1))
+        return (
+            grad_x,
+            grad_w1,
+            None,
+            None,
+            grad_gamma if ctx.needs_input_grad[4] else None,
+            grad_beta if ctx.needs_input_grad[5] else None,
+            grad_w2,
+            None,
+            None,
+        )
+
+
+def narrow_bn_act_linear(x: Tensor, w1: Tensor, bn: nn.BatchNorm1d, act: str, w2: Tensor, rows: PointRows) -> Tensor:
+    """:func:`bn_act_linear` for an input of few columns (x: (U, K), K much smaller than H): the same
+    function, computed without forming ``x @ w1.T`` apart from the pre-activations (see
+    ``_NarrowLinearBatchNormActLinear``)."""
+    if not uses_batch_stats(bn):
+        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+        shift = bn.bias - bn.running_mean * scale
+        return _act_forward(torch.addmm(shift, x, (w1 * scale.unsqueeze(1)).T), act) @ w2.T
+    n = _check_batch(rows)
+    out, mean, var = _NarrowLinearBatchNormActLinear.apply(
+        x, w1, rows.weight, n, bn.weight, bn.bias, w2, bn.eps, act
+    )
+    update_running_stats(bn, mean, var, n)
+    return out
+
+
 def position_mlp(mlp: nn.Sequential, rows: PointRows) -> Tensor:
     """ζ of every row: the position MLP ``Linear (no bias), BatchNorm1d, GELU, Linear (no bias)`` on the
     input that ``rows.position`` (with its tile and per-ROI term) stands for. Returns (U, d)."""
     l1, bn, _, l2 = mlp
     w1 = l1.weight
-    roi_term = None if rows.position_roi is None else rows.position_roi @ w1.T
+    x, w = rows.position, w1
     if rows.position_tile > 1:  # W·tile(p) = (Σ of W's column blocks)·p
-        w1 = w1.view(w1.shape[0], rows.position_tile, -1).sum(1)
-    return bn_act_linear(rows.position, w1, bn, "gelu", l2.weight, rows, roi_term)
+        w = w1.view(w1.shape[0], rows.position_tile, -1).sum(1)
+    if rows.position_roi is not None:  # W·(tile(p) + q_roi) = [W_tile, W]·[p, q_roi]
+        x = torch.cat([x, rows.position_roi.index_select(0, rows.roi)], 1)
+        w = torch.cat([w, w1], 1)
+    return narrow_bn_act_linear(x, w, bn, "gelu", l2.weight, rows)
 
 
 class _SegmentSoftmaxSum(torch.autograd.Function):
