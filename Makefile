@@ -14,7 +14,7 @@ PYPROJECTS := $(addsuffix /pyproject.toml,$(PROJECTS))
 PIP := PYTHONWARNINGS='ignore:Editable installation' $(PY) -m pip install -q --disable-pip-version-check \
 	-c constraints.txt
 
-.PHONY: demo test lint bench venv
+.PHONY: demo test lint bench venv demo-model
 
 venv: $(STAMP)
 
@@ -46,3 +46,16 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	for f in benchmarks/[!_]*.py; do $(PY) $$f || exit 1; done
+
+# The demo's committed model (apps/models/synthetic_apro3d, see apro3d.app.demo_model): one learning-curve
+# point of SECOND + RFE on the demo's 96 training frames (a val split of 120 frames to score it), then
+# exported as weights only. Hours on a 2-core CPU; --resume continues an interrupted run.
+DEMO_MODEL_STEPS ?= 2400
+DEMO_MODEL_OUT ?= out/demo_model
+demo-model: $(STAMP)
+	$(PY) -m apro3d.app.cli curves configs/synthetic/apro3d.yaml --steps $(DEMO_MODEL_STEPS) --seeds 0 \
+		--out $(DEMO_MODEL_OUT) --root data/synthetic_val120 --set data.synthetic.frames=216 \
+		--set data.synthetic.val_frames=120 --set train.progress=false --resume
+	$(PY) -m apro3d.app.demo_model $(DEMO_MODEL_OUT)/apro3d/steps$(DEMO_MODEL_STEPS)/seed0 \
+		--data-root data/synthetic_val120 --machine "$$(uname -m), $$(nproc) cores" \
+		--command "make demo-model DEMO_MODEL_STEPS=$(DEMO_MODEL_STEPS)"

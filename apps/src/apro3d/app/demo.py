@@ -8,7 +8,9 @@
    schedule to a wall-clock budget (the result then depends on the machine's speed);
 3. evaluate on the synthetic val split with the official KITTI metric — the refined detections and
    the RPN's own (SECOND alone, its standard post-processing) from the same run;
-4. draw bird's-eye views of a few val frames (GT green, detections red).
+4. draw bird's-eye views of a few val frames (GT green, detections red);
+5. evaluate and draw the committed model of the same config (``demo_model``: trained far longer
+   than a demo can), when the checkout holds it.
 """
 
 from __future__ import annotations
@@ -121,9 +123,43 @@ def demo_schedule(cfg, dataset_size: int, *, steps: int | None, minutes: float |
     return dataclasses.replace(cfg.train, epochs=epochs, max_steps=steps, max_minutes=minutes, log_every=1)
 
 
+def evaluate_committed_model(cfg, val, out: Path, render_frames: int) -> dict | None:
+    """The committed long-trained model of the same config (``demo_model``), evaluated on the demo's val
+    split and drawn like the demo's own; None (with a line saying why) when there is none to use."""
+    from .demo_model import find_demo_model, read_provenance
+
+    model_dir = find_demo_model()
+    if model_dir is None:
+        print("      (no committed model in this checkout: apps/models/synthetic_apro3d; `make demo-model` makes one)")
+        return None
+    detector = Detector.from_checkpoint(model_dir / "model.pt")
+    if detector.config.model != cfg.model:
+        print(f"      (the committed model {model_dir} is of another model config than this demo's: not shown)")
+        return None
+    detector.config = dataclasses.replace(detector.config, data=cfg.data)
+    prov = read_provenance(model_dir)
+    print(f"[+] the committed model of the same config: {prov['steps']} steps (seed {prov['seed']}, commit "
+          f"{str(prov['commit'])[:12]}), evaluated on the same val split")
+    results = evaluate_split(detector, cfg.data.val_split, out / "committed" / "results",
+                             stages=("first_stage", "final"))
+    print(format_demo_table(results))
+    write_text_atomic(out / "committed" / "metrics.json", json.dumps(results, indent=2))
+    pcr = cfg.model.rpn.point_cloud_range
+    pictures = []
+    for i in range(min(render_frames, len(val))):
+        frame = val[i]
+        det = detector.predict(frame.points)
+        pictures.append(render_bev(out / "committed" / "pictures" / f"{frame.frame_id}_bev.png", frame.points,
+                                   gt_boxes=frame.boxes, pred_boxes=det.boxes, pred_scores=det.scores,
+                                   extent=(pcr[0], pcr[1], pcr[3], pcr[4]),
+                                   title=f"{frame.frame_id}: GT green, committed SECOND + RFE "
+                                         f"({prov['steps']} steps) red"))
+    return {"model_dir": str(model_dir), "provenance": prov, "results": results, "pictures": pictures}
+
+
 def run_demo(out: Path, steps: int | None = None, *, minutes: float | None = None,
              config: str = "synthetic/apro3d.yaml", render_frames: int = 4, overrides: tuple[str, ...] = (),
-             bn_batches: int = 24) -> dict:
+             bn_batches: int = 24, committed_model: bool = True) -> dict:
     if steps is not None and minutes is not None:
         raise ValueError(f"--steps and --minutes: give one of them, got steps={steps} and minutes={minutes}")
     if minutes is not None and not minutes > 0:
@@ -191,6 +227,7 @@ def run_demo(out: Path, steps: int | None = None, *, minutes: float | None = Non
                                    gt_boxes=frame.boxes, pred_boxes=det.boxes, pred_scores=det.scores,
                                    extent=(pcr[0], pcr[1], pcr[3], pcr[4]),
                                    title=f"{frame.frame_id}: GT green, SECOND + RFE red"))
+    committed = evaluate_committed_model(cfg, val, out, render_frames) if committed_model else None
     total = (time.monotonic() - started) / 60
     eval_s, eval_cpu = time.monotonic() - eval_started, time.process_time() - eval_cpu
     other_s = total * 60 - data_s - train_s - eval_s  # the timed steps, BatchNorm re-estimation
@@ -199,7 +236,9 @@ def run_demo(out: Path, steps: int | None = None, *, minutes: float | None = Non
     print(f"  training log    {run_dir / 'train_log.jsonl'}")
     print(f"  metrics         {out / 'metrics.json'}  (result files in {out / 'results'})")
     print(f"  pictures        {out / 'pictures'}  ({len(pictures)} BEV PNGs)")
-    return {"results": results, "summary": summary, "pictures": pictures, "minutes": total,
+    if committed is not None:
+        print(f"  committed model {committed['model_dir']}  (its metrics: {out / 'committed' / 'metrics.json'})")
+    return {"results": results, "summary": summary, "pictures": pictures, "minutes": total, "committed": committed,
             "seconds_per_step_estimate": step_s,
             "phase_seconds": {"data": data_s, "train": train_s, "eval_and_pictures": eval_s, "other": other_s},
             "phase_cpu_seconds": {"data": data_cpu, "train": train_cpu, "eval_and_pictures": eval_cpu,
