@@ -238,7 +238,8 @@ def test_encoder_on_distinct_rows_equals_the_dense_layout(kw):
 
 
 @pytest.mark.parametrize("act", ["relu", "gelu"])
-def test_fused_operators_pass_gradcheck(act):
+@pytest.mark.parametrize("op", [bn_act_linear, narrow_bn_act_linear])
+def test_fused_operators_pass_gradcheck(act, op):
     g = torch.Generator().manual_seed(4)
     roi = torch.tensor([0, 0, 1, 1, 1, 2])
     weight = torch.tensor([2.0, 1.0, 1.0, 3.0, 1.0, 4.0], dtype=torch.float64)
@@ -252,7 +253,7 @@ def test_fused_operators_pass_gradcheck(act):
         # batch statistics, no running ones (gradcheck calls forward many times)
         norm = SimpleNamespace(weight=gamma, bias=beta, eps=bn.eps, training=True, running_mean=None,
                                track_running_stats=False)
-        out = bn_act_linear(x, w1, norm, act, w2, rows)
+        out = op(x, w1, norm, act, w2, rows)
         return segment_softmax_sum(out, out.unsqueeze(-1) * 0.5 + 1.0, rows)
 
     params = [p.detach().clone().requires_grad_(True) for p in (mlp[0].weight, bn.weight, bn.bias, mlp[3].weight)]
@@ -325,24 +326,3 @@ def test_narrow_bn_act_linear_equals_torch_modules_on_repeated_rows(act, weighte
     with pytest.raises(ValueError, match="more than 1 value"):
         ours.train()
         narrow_bn_act_linear(x[:1], ours[0].weight, ours[1], act, ours[3].weight, dense_rows(x[:1, None], None))
-
-
-@pytest.mark.parametrize("act", ["relu", "gelu"])
-def test_narrow_bn_act_linear_passes_gradcheck(act):
-    g = torch.Generator().manual_seed(7)
-    roi = torch.tensor([0, 0, 1, 1, 1, 2])
-    weight = torch.tensor([2.0, 1.0, 1.0, 3.0, 1.0, 4.0], dtype=torch.float64)
-    rows = PointRows(torch.zeros(6, 1), None, roi, weight, 3, int(weight.sum()), None)
-    mlp = _reference_mlp(3, 5, 2, act).train()
-    _randomise(mlp, g)
-    x = torch.randn(6, 3, generator=g, dtype=torch.float64, requires_grad=True)
-    bn = mlp[1]
-
-    def f(x, w1, gamma, beta, w2):
-        norm = SimpleNamespace(weight=gamma, bias=beta, eps=bn.eps, training=True, running_mean=None,
-                               track_running_stats=False)
-        out = narrow_bn_act_linear(x, w1, norm, act, w2, rows)
-        return segment_softmax_sum(out, out.unsqueeze(-1) * 0.5 + 1.0, rows)
-
-    params = [p.detach().clone().requires_grad_(True) for p in (mlp[0].weight, bn.weight, bn.bias, mlp[3].weight)]
-    assert torch.autograd.gradcheck(f, (x, *params), eps=1e-6, atol=1e-6)

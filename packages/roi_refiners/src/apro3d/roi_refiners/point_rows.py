@@ -77,6 +77,19 @@ def _weighted_mean_var(y: Tensor, weight: Tensor | None, n: int) -> tuple[Tensor
     return mean, var
 
 
+def _act_linear_backward(grad_out: Tensor, w2: Tensor, pre: Tensor, act: str, need_w2: bool):
+    """Backward of ``act(pre) @ w2.T``: (d pre, d w2 or None). ``pre`` is overwritten (relu in place)."""
+    dg = grad_out @ w2
+    if act == "relu":
+        dpre = torch.ops.aten.threshold_backward(dg, pre, 0.0)
+        g = pre.relu_()
+    else:
+        dpre = torch.ops.aten.gelu_backward(dg, pre)
+        g = torch.nn.functional.gelu(pre)
+    del dg
+    return dpre, (grad_out.T @ g if need_w2 else None)
+
+
 class _BatchNormActLinear(torch.autograd.Function):
     """``act(BatchNorm_train(y)) @ w2.T`` with weighted batch statistics; saves y, not its images.
 
@@ -103,16 +116,8 @@ class _BatchNormActLinear(torch.autograd.Function):
         n, act = ctx.n, ctx.act
         scale = gamma * rstd
         pre = torch.addcmul(beta - mean * scale, y, scale)
-        dg = grad_out @ w2
-        if act == "relu":
-            dpre = torch.ops.aten.threshold_backward(dg, pre, 0.0)
-            g = pre.relu_()
-        else:
-            dpre = torch.ops.aten.gelu_backward(dg, pre)
-            g = torch.nn.functional.gelu(pre)
-        del dg, pre
-        grad_w2 = grad_out.T @ g if ctx.needs_input_grad[5] else None
-        del g
+        dpre, grad_w2 = _act_linear_backward(grad_out, w2, pre, act, ctx.needs_input_grad[5])
+        del pre
         grad_beta = dpre.sum(0)
         # Σ dpre·x̂ with x̂ = (y - mean)·rstd, without forming x̂
         grad_gamma = ((dpre * y).sum(0) - mean * grad_beta) * rstd
@@ -229,16 +234,8 @@ class _NarrowLinearBatchNormActLinear(torch.autograd.Function):
         scale = gamma * rstd
         mean = w1 @ mean_x
         pre = torch.addmm(beta - mean * scale, x, (w1 * scale.unsqueeze(1)).T)
-        dg = grad_out @ w2
-        if act == "relu":
-            dpre = torch.ops.aten.threshold_backward(dg, pre, 0.0)
-            g = pre.relu_()
-        else:
-            dpre = torch.ops.aten.gelu_backward(dg, pre)
-            g = torch.nn.functional.gelu(pre)
-        del dg, pre
-        grad_w2 = grad_out.T @ g if ctx.needs_input_grad[6] else None
-        del g
+        dpre, grad_w2 = _act_linear_backward(grad_out, w2, pre, act, ctx.needs_input_grad[6])
+        del pre
         grad_beta = dpre.sum(0)
         xc = x - mean_x
         a = dpre.T @ xc  # (H, K): Σ_u dpre_u (x_u - mean_x)ᵀ
@@ -257,17 +254,9 @@ class _NarrowLinearBatchNormActLinear(torch.autograd.Function):
             if weight is not None:
                 per_row.mul_(weight.unsqueeze(1))
             grad_x = torch.addmm(per_row.neg_(), dpre, w1 * scale.unsqueeze(1))
-        return (
-            grad_x,
-            grad_w1,
-            None,
-            None,
-            grad_gamma if ctx.needs_input_grad[4] else None,
-            grad_beta if ctx.needs_input_grad[5] else None,
-            grad_w2,
-            None,
-            None,
-        )
+        need = ctx.needs_input_grad
+        return (grad_x, grad_w1, None, None, grad_gamma if need[4] else None, grad_beta if need[5] else None,
+                grad_w2, None, None)
 
 
 def narrow_bn_act_linear(x: Tensor, w1: Tensor, bn: nn.BatchNorm1d, act: str, w2: Tensor, rows: PointRows) -> Tensor:
