@@ -123,6 +123,20 @@ def demo_schedule(cfg, dataset_size: int, *, steps: int | None, minutes: float |
     return dataclasses.replace(cfg.train, epochs=epochs, max_steps=steps, max_minutes=minutes, log_every=1)
 
 
+def draw_val_frames(detector, val, cfg, folder: Path, render_frames: int, label: str) -> list:
+    """BEV pictures of the first ``render_frames`` val frames: GT green, ``label``'s detections red."""
+    pcr = cfg.model.rpn.point_cloud_range
+    pictures = []
+    for i in range(min(render_frames, len(val))):
+        frame = val[i]
+        det = detector.predict(frame.points)
+        pictures.append(render_bev(folder / f"{frame.frame_id}_bev.png", frame.points,
+                                   gt_boxes=frame.boxes, pred_boxes=det.boxes, pred_scores=det.scores,
+                                   extent=(pcr[0], pcr[1], pcr[3], pcr[4]),
+                                   title=f"{frame.frame_id}: GT green, {label} red"))
+    return pictures
+
+
 def evaluate_committed_model(cfg, val, out: Path, render_frames: int) -> dict | None:
     """The committed long-trained model of the same config (``demo_model``), evaluated on the demo's val
     split and drawn like the demo's own; None (with a line saying why) when there is none to use."""
@@ -144,16 +158,8 @@ def evaluate_committed_model(cfg, val, out: Path, render_frames: int) -> dict | 
                              stages=("first_stage", "final"))
     print(format_demo_table(results))
     write_text_atomic(out / "committed" / "metrics.json", json.dumps(results, indent=2))
-    pcr = cfg.model.rpn.point_cloud_range
-    pictures = []
-    for i in range(min(render_frames, len(val))):
-        frame = val[i]
-        det = detector.predict(frame.points)
-        pictures.append(render_bev(out / "committed" / "pictures" / f"{frame.frame_id}_bev.png", frame.points,
-                                   gt_boxes=frame.boxes, pred_boxes=det.boxes, pred_scores=det.scores,
-                                   extent=(pcr[0], pcr[1], pcr[3], pcr[4]),
-                                   title=f"{frame.frame_id}: GT green, committed SECOND + RFE "
-                                         f"({prov['steps']} steps) red"))
+    pictures = draw_val_frames(detector, val, cfg, out / "committed" / "pictures", render_frames,
+                               f"committed SECOND + RFE ({prov['steps']} steps)")
     return {"model_dir": str(model_dir), "provenance": prov, "results": results, "pictures": pictures}
 
 
@@ -218,15 +224,7 @@ def run_demo(out: Path, steps: int | None = None, *, minutes: float | None = Non
     from .experiment import open_split
 
     val = open_split(cfg.data, cfg.data.val_split, cfg.model.rpn.point_cloud_range)
-    pcr = cfg.model.rpn.point_cloud_range
-    pictures = []
-    for i in range(min(render_frames, len(val))):
-        frame = val[i]
-        det = detector.predict(frame.points)
-        pictures.append(render_bev(out / "pictures" / f"{frame.frame_id}_bev.png", frame.points,
-                                   gt_boxes=frame.boxes, pred_boxes=det.boxes, pred_scores=det.scores,
-                                   extent=(pcr[0], pcr[1], pcr[3], pcr[4]),
-                                   title=f"{frame.frame_id}: GT green, SECOND + RFE red"))
+    pictures = draw_val_frames(detector, val, cfg, out / "pictures", render_frames, "SECOND + RFE")
     committed = evaluate_committed_model(cfg, val, out, render_frames) if committed_model else None
     total = (time.monotonic() - started) / 60
     eval_s, eval_cpu = time.monotonic() - eval_started, time.process_time() - eval_cpu

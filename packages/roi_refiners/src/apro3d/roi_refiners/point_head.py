@@ -20,7 +20,7 @@ from apro3d.box_ops import PointResidualCoder, points_in_boxes, points_to_box_fr
 from apro3d.box_ops.structures import FeatureSpec, GroundTruth, PointFeatures
 
 from .losses import smooth_l1
-from .point_rows import update_running_stats, uses_batch_stats
+from .point_rows import linear_moments, row_moments, update_running_stats, uses_batch_stats
 
 __all__ = ["AuxiliaryPointHeadConfig", "AuxiliaryPointHead", "branch_on_rows", "sigmoid_focal_loss"]
 
@@ -64,13 +64,6 @@ def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float, gamma: flo
     return alpha_w * pt.pow(gamma) * bce
 
 
-def _moments(x: Tensor) -> tuple[Tensor, Tensor]:
-    """Column means (C,) and biased covariance (C, C) of the rows of x (N, C)."""
-    mean = x.mean(0)
-    xc = x - mean
-    return mean, (xc.T @ xc) / x.shape[0]
-
-
 def branch_on_rows(branch: nn.Sequential, x: Tensor, index: Tensor, moments: tuple[Tensor, Tensor]) -> Tensor:
     """``branch(x)[index]`` for a ``Linear, BatchNorm1d, activation, Linear`` branch, computing only
     the rows ``index``.
@@ -93,8 +86,9 @@ def branch_on_rows(branch: nn.Sequential, x: Tensor, index: Tensor, moments: tup
         raise ValueError(f"Expected more than 1 value per channel when training, got input size {n}")
     mean_x, cov_x = moments
     w = l1.weight
-    mean = mean_x @ w.T if l1.bias is None else torch.addmv(l1.bias, w, mean_x)
-    var = ((w @ cov_x) * w).sum(1).clamp_min(0.0)  # biased; >= 0 up to rounding
+    mean, var = linear_moments(w, mean_x, cov_x)  # var biased
+    if l1.bias is not None:
+        mean = mean + l1.bias
     h = l1(sub)
     scale = torch.rsqrt(var + bn.eps)
     if bn.weight is not None:
@@ -184,7 +178,7 @@ class AuxiliaryPointHead(nn.Module):
         # (their BatchNorm statistics still come from all points, as in the official head)
         idx = fg.nonzero().view(-1)
         batch_stats = uses_batch_stats(self.part[1]) or uses_batch_stats(self.center[1])
-        moments = _moments(x) if batch_stats else (None, None)
+        moments = row_moments(x) if batch_stats else (None, None)
         part = branch_on_rows(self.part, x, idx, moments)
         center = branch_on_rows(self.center, x, idx, moments)
         bce = F.binary_cross_entropy_with_logits(part, part_t[idx].clamp(0.0, 1.0), reduction="none")

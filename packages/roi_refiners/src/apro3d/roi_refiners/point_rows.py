@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-__all__ = ["PointRows", "dense_rows", "bn_act_linear", "narrow_bn_act_linear", "position_mlp", "segment_softmax_sum"]
+__all__ = ["PointRows", "dense_rows", "bn_act_linear", "narrow_bn_act_linear", "position_mlp", "segment_softmax_sum",
+           "row_moments", "linear_moments"]
 
 
 @dataclass(frozen=True)
@@ -160,10 +161,7 @@ def bn_act_linear(
     folded into ``w1``.
     """
     if not uses_batch_stats(bn):
-        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-        shift = bn.bias - bn.running_mean * scale
-        pre = torch.addmm(shift, x, (w1 * scale.unsqueeze(1)).T)
-        return _act_forward(pre, act) @ w2.T
+        return _folded_bn_act_linear(x, w1, bn, act, w2)
     n = _check_batch(rows)
     y = x @ w1.T
     out, mean, var = _BatchNormActLinear.apply(y, rows.weight, n, bn.weight, bn.bias, w2, bn.eps, act)
@@ -194,12 +192,27 @@ def _check_batch(rows: PointRows) -> int:
     return n
 
 
-def _weighted_moments(x: Tensor, weight: Tensor | None, n: int) -> tuple[Tensor, Tensor]:
-    """Per-column mean (K,) and biased covariance (K, K) of the dense rows, from the centred rows."""
+def row_moments(x: Tensor, weight: Tensor | None = None, n: int | None = None) -> tuple[Tensor, Tensor]:
+    """Per-column mean (K,) and biased covariance (K, K) of the dense rows that x (U, K) stands for
+    (row u ``weight[u]`` times, n = Σ weight; every row once without weight), from the centred rows."""
+    n = x.shape[0] if n is None else n
     mean = (x.sum(0) if weight is None else weight @ x) / n
     xc = x - mean
     xw = xc if weight is None else xc * weight.unsqueeze(1)
     return mean, (xw.T @ xc) / n
+
+
+def linear_moments(w: Tensor, mean_x: Tensor, cov_x: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean (H,) and biased variance (H,) of y = x @ w.T from x's mean and covariance:
+    ``w mean_x`` and ``diag(w Σ wᵀ)`` (>= 0 up to rounding, clamped)."""
+    return w @ mean_x, ((w @ cov_x) * w).sum(1).clamp_min_(0.0)
+
+
+def _folded_bn_act_linear(x: Tensor, w1: Tensor, bn: nn.BatchNorm1d, act: str, w2: Tensor) -> Tensor:
+    """Eval (running statistics): the BatchNorm folded into the first matmul."""
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    shift = bn.bias - bn.running_mean * scale
+    return _act_forward(torch.addmm(shift, x, (w1 * scale.unsqueeze(1)).T), act) @ w2.T
 
 
 class _NarrowLinearBatchNormActLinear(torch.autograd.Function):
@@ -214,9 +227,8 @@ class _NarrowLinearBatchNormActLinear(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, w1, weight, n, gamma, beta, w2, eps, act):
-        mean_x, cov = _weighted_moments(x, weight, n)
-        mean = w1 @ mean_x
-        var = ((w1 @ cov) * w1).sum(1).clamp_min_(0.0)
+        mean_x, cov = row_moments(x, weight, n)
+        mean, var = linear_moments(w1, mean_x, cov)
         rstd = torch.rsqrt(var + eps)
         scale = gamma * rstd
         pre = torch.addmm(beta - mean * scale, x, (w1 * scale.unsqueeze(1)).T)
@@ -264,9 +276,7 @@ def narrow_bn_act_linear(x: Tensor, w1: Tensor, bn: nn.BatchNorm1d, act: str, w2
     function, computed without forming ``x @ w1.T`` apart from the pre-activations (see
     ``_NarrowLinearBatchNormActLinear``)."""
     if not uses_batch_stats(bn):
-        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-        shift = bn.bias - bn.running_mean * scale
-        return _act_forward(torch.addmm(shift, x, (w1 * scale.unsqueeze(1)).T), act) @ w2.T
+        return _folded_bn_act_linear(x, w1, bn, act, w2)
     n = _check_batch(rows)
     out, mean, var = _NarrowLinearBatchNormActLinear.apply(
         x, w1, rows.weight, n, bn.weight, bn.bias, w2, bn.eps, act
