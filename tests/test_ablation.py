@@ -196,6 +196,7 @@ def test_markdown_shows_numbers_failures_and_the_papers_separately(toy_runs):
     assert row_c.count("failed") >= 5 and "ImportError" in row_c
     gain = next(line for line in lines if line.startswith("| A vs B | 2 |"))
     assert "+8.50 ± 2.12" in gain
+    assert "Protocol: a fixed budget per run; convergence not checked" in md  # no curve behind it
     # toy has no paper numbers; a real experiment prints them in their own, labelled table
     assert "paper" not in md.lower()
     pe = EXPERIMENTS["position-encoding"]

@@ -396,6 +396,8 @@ def _prepare(plan: RunPlan, config: Path, *, root: str | None, budget: Sequence[
 def _score(plan: RunPlan, config: Path, cfg, trainer, summary: dict[str, Any], train_seconds: float, *,
            experiment: str, bn_batches: int) -> dict[str, Any]:
     """Rank 0: re-estimate BatchNorm, evaluate on val, write ``metrics.json``."""
+    import torch
+
     from .demo import recalibrate_demo_batchnorm
 
     path = plan.run_dir
@@ -410,6 +412,9 @@ def _score(plan: RunPlan, config: Path, cfg, trainer, summary: dict[str, Any], t
         "config": str(config), "architecture": cfg.model.architecture,
         "steps": summary["global_step"], "epochs": summary["epoch"], "stopped_early": summary["stopped_early"],
         "train_seconds": train_seconds, "eval_seconds": time.monotonic() - tick, "bn_batches": bn,
+        # the trainer's time over every process of the run (a resumed run's included), and the torch
+        # threads of this one: their product is the run's CPU time (an upper bound)
+        "train_elapsed_seconds": summary.get("elapsed_seconds"), "threads": torch.get_num_threads(),
         "train_frames": len(trainer.dataset), **metrics,
     }
     _write_json(path / "metrics.json", record)

@@ -82,6 +82,15 @@ def _read_run(path: Path) -> dict[str, Any]:
     return {"status": "pending"}
 
 
+def cpu_seconds(record: Mapping[str, Any]) -> float:
+    """A finished run's training CPU time: the trainer's time over all its processes times its torch
+    threads (records written before those fields existed: the last process's wall time, one thread)."""
+    elapsed = record.get("train_elapsed_seconds")
+    if elapsed is None:
+        elapsed = record.get("train_seconds") or 0.0
+    return float(elapsed) * int(record.get("threads") or 1)
+
+
 def _cells(per_seed: Mapping[int, float | None]) -> dict[str, Any]:
     vals = {s: v for s, v in per_seed.items() if v is not None}
     mean, std = mean_std(list(vals.values()))
@@ -89,12 +98,16 @@ def _cells(per_seed: Mapping[int, float | None]) -> dict[str, Any]:
 
 
 def build_report(experiment, exp_dir: str | os.PathLike, seeds: Sequence[int],
-                 meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
+                 meta: Mapping[str, Any] | None = None,
+                 run_path: Callable[[str, int], Path] | None = None) -> dict[str, Any]:
     """The report of ``experiment`` (an ``ablation.Experiment``) from the run folders under
-    ``exp_dir`` (``<method>/seed<k>/metrics.json`` or ``error.json``) for the given seeds."""
+    ``exp_dir`` (``<method>/seed<k>/metrics.json`` or ``error.json``) for the given seeds;
+    ``run_path(method, seed)`` names another layout (the converged protocol's curve points)."""
     exp_dir = Path(exp_dir)
     seeds = [int(s) for s in seeds]
-    runs = {m.key: {s: _read_run(exp_dir / m.key / f"seed{s}") for s in seeds} for m in experiment.methods}
+    if run_path is None:
+        run_path = lambda key, s: exp_dir / key / f"seed{s}"  # noqa: E731
+    runs = {m.key: {s: _read_run(run_path(m.key, s)) for s in seeds} for m in experiment.methods}
     present = {cls for per in runs.values() for r in per.values() if r["status"] == "ok"
                for cls in (r.get("final") or {})}
     columns = [(c, d) for c, d in COLUMNS if not present or c in present]
@@ -123,6 +136,8 @@ def build_report(experiment, exp_dir: str | os.PathLike, seeds: Sequence[int],
                                    if r["status"] == "ok" and r.get("first_stage_error")],
             "steps": {str(s): r.get("steps") for s, r in runs[m.key].items() if r["status"] == "ok"},
             "train_seconds": {str(s): r.get("train_seconds") for s, r in runs[m.key].items() if r["status"] == "ok"},
+            "epochs": {str(s): r.get("epochs") for s, r in runs[m.key].items() if r["status"] == "ok"},
+            "cpu_hours": math.fsum(cpu_seconds(r) for r in runs[m.key].values() if r["status"] == "ok") / 3600.0,
         })
     gains = []
     for g in experiment.gains:
@@ -176,6 +191,36 @@ def _effort(report: Mapping[str, Any]) -> str:
             f"{span(min(secs), max(secs), lambda v: f'{v / 60:.1f}')} min of training.")
 
 
+def _protocol_lines(report: Mapping[str, Any]) -> list[str]:
+    """The protocol paragraph: a converged protocol's budget, slowest row and CPU-hours per row, or a
+    warning that a fixed budget says nothing about convergence."""
+    p = report.get("protocol")
+    if not p:
+        return ["Protocol: a fixed budget per run; convergence not checked (`--protocol converged` chooses "
+                "the budget from the rows' learning curves).", ""]
+    labels = {r["key"]: r["label"] for r in report["rows"]}
+    epochs = sorted({v for r in report["rows"] for v in r.get("epochs", {}).values() if v is not None})
+    epoch_text = "" if not epochs else f" ({'/'.join(map(str, epochs))} epochs)"
+    onset = p["rows"][p["slowest"]]["flat_from"]
+    slow = (f"the slowest row, {labels.get(p['slowest'], p['slowest'])}, is flat from there" if onset is not None
+            else f"{labels.get(p['slowest'], p['slowest'])} is not flat by the curves' largest budget")
+    metric = p["metric"].replace("/", " ").replace("3d", "3D").replace("bev", "BEV")
+    hours = ", ".join(f"{r['label']} {r.get('cpu_hours', 0.0):.2f}" for r in report["rows"])
+    lines = [f"Protocol **converged**: every row trained **{p['steps']} steps**{epoch_text} of its one-cycle "
+             f"schedule, seeds {', '.join(map(str, report['seeds']))}. The budget is the one from which every "
+             f"row's {metric} moderate curve stays within {p['flat_ap']:g} AP; {slow} (curves of every row "
+             f"at {', '.join(map(str, p['curve_steps']))} steps, seeds "
+             f"{', '.join(map(str, p['curve_seeds']))}: `{p['curves']}`). CPU-hours per row (its table "
+             f"runs): {hours}; the curves in all: {p['curves_cpu_hours']:.2f}.", ""]
+    not_flat = [labels.get(k, k) for k, e in p["rows"].items() if not e["flat"]]
+    if not_flat:
+        lines += [f"**Not converged**: {', '.join(not_flat)} (marked in the table): their numbers are those of "
+                  f"an unfinished curve, not a plateau.", ""]
+    if report.get("command"):
+        lines += ["Made with:", "", f"    {report['command']}", ""]
+    return lines
+
+
 def format_markdown(report: Mapping[str, Any]) -> str:
     cols = report["columns"]
     keys = [c["key"] for c in cols]
@@ -185,9 +230,14 @@ def format_markdown(report: Mapping[str, Any]) -> str:
              f"(n). Budget per run: {report.get('budget', '?')}"
              + "".join(f", `--set {o}`" for o in report.get("overrides", ()))
              + f"; seeds: {', '.join(str(s) for s in report['seeds'])}.{_effort(report)}", "",
+             *_protocol_lines(report),
              f"| method | n | {_header(cols)} | notes |", "|" + "---|" * (len(cols) + 3)]
+    flatness = (report.get("protocol") or {}).get("rows", {})
     for row in report["rows"]:
         notes = []
+        curve = flatness.get(row["key"])
+        if curve is not None and not curve["flat"]:
+            notes.append(f"curve at {report['protocol']['steps']} steps: {curve['verdict']}")
         if row["failed"]:
             seeds = ", ".join(str(f["seed"]) for f in row["failed"])
             notes.append(f"**failed** (seed {seeds}): {_one_line(row['failed'][0]['error'])}")
@@ -211,7 +261,9 @@ def format_markdown(report: Mapping[str, Any]) -> str:
         lines += ["", "Gains in AP points, paired by seed (mean ± std of the per-seed differences):", "",
                   f"| gain | n | {_header(cols)} |", "|" + "---|" * (len(cols) + 2)]
         for g in report["gains"]:
-            lines.append(f"| {g['label']} | {g['n']} | {' | '.join(_fmt(g['values'][k], True) for k in keys)} |")
+            unflat = [k for k in (g["minuend"], g["subtrahend"]) if k in flatness and not flatness[k]["flat"]]
+            label = g["label"] + (" (**a row not flat**)" if unflat else "")
+            lines.append(f"| {label} | {g['n']} | {' | '.join(_fmt(g['values'][k], True) for k in keys)} |")
     paper = PAPER.get(report["experiment"], ())
     if paper:
         paper_cols = [column_key(c, d) for c, d in COLUMNS]

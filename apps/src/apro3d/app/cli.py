@@ -151,9 +151,24 @@ def cmd_ablate(args) -> int:
     from .ablation_report import format_markdown
 
     out = Path(args.out or Path("out") / "ablation" / args.dataset)
-    report = run_experiment(args.experiment, dataset=args.dataset, root=args.root,
-                            budget_minutes=args.budget_minutes, epochs=args.epochs, seeds=args.seeds, out=out,
-                            resume=args.resume, overrides=args.set, bn_batches=args.bn_batches)
+    if args.protocol == "converged":
+        from .ablation_converged import run_converged
+
+        if args.epochs is not None or args.budget_minutes is not None:
+            raise ValueError("--protocol converged: the budget comes from the learning curves; "
+                             "drop --epochs / --budget-minutes")
+        if not args.curve_steps:
+            raise ValueError("--protocol converged: expected --curve-steps (the curves' budgets, e.g. "
+                             "600 1200 2400 4800 9600), got none")
+        report = run_converged(args.experiment, curve_steps=args.curve_steps, curve_seeds=args.curve_seeds,
+                               seeds=args.seeds, dataset=args.dataset, root=args.root, out=out,
+                               resume=args.resume, overrides=args.set, bn_batches=args.bn_batches)
+    else:
+        if args.curve_steps or args.curve_seeds != [0, 1]:
+            raise ValueError("--curve-steps / --curve-seeds: only with --protocol converged")
+        report = run_experiment(args.experiment, dataset=args.dataset, root=args.root,
+                                budget_minutes=args.budget_minutes, epochs=args.epochs, seeds=args.seeds,
+                                out=out, resume=args.resume, overrides=args.set, bn_batches=args.bn_batches)
     if report is not None:  # rank 0 (or the only process)
         print(format_markdown(report))
         folder = out / args.experiment
@@ -226,6 +241,14 @@ def build_parser() -> argparse.ArgumentParser:
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--budget-minutes", type=float, help="wall-clock training minutes per run")
     budget.add_argument("--epochs", type=int, help="training epochs per run")
+    p.add_argument("--protocol", choices=["fixed", "converged"], default="fixed",
+                   help="fixed: every run the recipe's schedule (or --epochs / --budget-minutes); converged: "
+                   "learning curves of every row first (--curve-steps, --curve-seeds), then every row at the "
+                   "budget from which the slowest row's Car 3D curve is flat (the paper's protocol)")
+    p.add_argument("--curve-steps", type=int, nargs="+", default=None,
+                   help="converged protocol: the curves' budgets in steps (three at least)")
+    p.add_argument("--curve-seeds", type=int, nargs="+", default=[0, 1],
+                   help="converged protocol: the curves' seeds (default: 0 1)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="train.seed of the runs (default: 0 1 2)")
     p.add_argument("--out", help="output folder (default: out/ablation/DATASET)")
     p.add_argument("--resume", action="store_true", help="skip finished runs, continue interrupted ones, "

@@ -33,11 +33,11 @@ from typing import Any
 
 from ._io import atomic_write
 from .ablation import run_action
-from .ablation_report import _read_run, mean_std, write_report_files
+from .ablation_report import _read_run, cpu_seconds, mean_std, write_report_files
 
 __all__ = ["FLAT_AP", "METRICS", "CurvePlan", "plan_curve_runs", "curve_run_dir", "run_curves",
            "build_curve_report", "format_curves_markdown", "render_curves", "write_curve_report",
-           "smallest_budget_reaching"]
+           "smallest_budget_reaching", "flat_from"]
 
 #: the last three budgets' means must lie within this many AP points for a curve to be flat
 FLAT_AP = 1.0
@@ -121,13 +121,16 @@ def run_curves(
     overrides: Sequence[str] = (),
     bn_batches: int = 24,
     command: str | None = None,
+    report_span: tuple[Sequence[int], Sequence[int]] | None = None,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Train and score every (config, budget, seed); return the report (also written to ``out``).
 
     ``configs``: curve name -> config file. ``bn_batches``: training batches for the BatchNorm
     re-estimation before scoring (24, as ``apro3d demo``, so a curve point and the demo are scored
-    alike). ``command``: the command line recorded in the report (default: a reconstruction)."""
+    alike). ``command``: the command line recorded in the report (default: a reconstruction).
+    ``report_span``: the (budgets, seeds) the report covers, when they are more than the ones run
+    here (a caller adding seeds at one budget of curves it ran before); default: the ones run."""
     from .ablation import RunPlan, _run_one, _write_json
     from .trainer import TrainingTerminated
 
@@ -148,6 +151,10 @@ def run_curves(
              *(x for o in overrides for x in ("--set", shlex.quote(o))),
              *([] if bn_batches == 24 else ["--bn-batches", str(bn_batches)])])
     plans = plan_curve_runs(names, steps, seeds, out, resume=resume)
+    span_steps, span_seeds = steps, seeds
+    if report_span is not None:
+        span_steps = _check_budgets(sorted(set(report_span[0]) | set(steps)))
+        span_seeds = _check_seeds(sorted(set(report_span[1]) | set(seeds)))
     meta = {"command": command, "configs": {k: str(v) for k, v in configs.items()}, "overrides": list(overrides),
             "bn_batches": bn_batches}
     for i, plan in enumerate(plans, 1):
@@ -167,7 +174,7 @@ def run_curves(
             log(f"    done: {record['steps']} steps in {record['train_seconds']:.0f} s"
                 + (f", Car moderate 3D AP {car:.2f}" if car is not None else ""))
         except TrainingTerminated:
-            write_curve_report(out, build_curve_report(out, names, steps, seeds, meta))
+            write_curve_report(out, build_curve_report(out, names, span_steps, span_seeds, meta))
             raise
         except Exception as exc:  # noqa: BLE001 - a failed run is recorded; the others go on
             _write_json(plan.run_dir / "error.json", {
@@ -175,8 +182,8 @@ def run_curves(
                 "steps": plan.steps, "config": str(configs[plan.name]), "error": f"{type(exc).__name__}: {exc}",
                 "traceback": traceback.format_exc()})
             log(f"    FAILED: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
-        write_curve_report(out, build_curve_report(out, names, steps, seeds, meta))
-    report = build_curve_report(out, names, steps, seeds, meta)
+        write_curve_report(out, build_curve_report(out, names, span_steps, span_seeds, meta))
+    report = build_curve_report(out, names, span_steps, span_seeds, meta)
     write_curve_report(out, report)
     return report
 
@@ -240,12 +247,27 @@ def build_curve_report(out: str | os.PathLike, names: Sequence[str], steps: Sequ
                                    "per_seed": {str(k): v for k, v in sorted(vals.items())}})
                 per_metric[metric_key(cls, view)] = {"points": points, **_flat(points)}
             entry["stages"][stage] = per_metric
-        hours = [r.get("train_seconds") or 0.0 for r in runs.values() if r["status"] == "ok"]
-        entry["cpu_hours"] = math.fsum(hours) / 3600.0
+        entry["cpu_hours"] = math.fsum(cpu_seconds(r) for r in runs.values() if r["status"] == "ok") / 3600.0
         curves.append(entry)
     return {"kind": "learning_curves", "metric": "AP R40, moderate, val split (%)", "flat_ap": FLAT_AP,
             "steps": steps, "seeds": seeds, "metrics": [metric_key(c, v) for c, v in METRICS],
             **dict(meta or {}), "curves": curves}
+
+
+def flat_from(points: Sequence[Mapping[str, Any]]) -> int | None:
+    """The smallest budget from which a curve stays flat: the points scored at it and at every larger
+    budget (three at least) lie within ``FLAT_AP`` of each other, and not all below ``FLAT_AP``. None
+    when no such budget exists (the curve is not flat at its end, not learning, or too short). A
+    curve that was flat in the middle and rose again is flat only from where it stops moving."""
+    scored = [p for p in sorted(points, key=lambda p: p["steps"]) if p["mean"] is not None]
+    best = None
+    for i in range(len(scored) - 3, -1, -1):  # grow the tail backwards while it stays within FLAT_AP
+        means = [p["mean"] for p in scored[i:]]
+        if max(means) - min(means) > FLAT_AP + 1e-9:
+            break
+        if max(means) >= FLAT_AP:
+            best = scored[i]["steps"]
+    return best
 
 
 def smallest_budget_reaching(report: Mapping[str, Any], name: str, fraction: float = 0.9,
@@ -298,7 +320,8 @@ def format_curves_markdown(report: Mapping[str, Any]) -> str:
     for c in report["curves"]:
         cfg = report.get("configs", {}).get(c["name"], "")
         lines += [f"## {c['name']}" + (f" (`{cfg}`)" if cfg else ""), "",
-                  f"Training time of the scored runs: {c['cpu_hours']:.2f} h (wall clock, one process each).", ""]
+                  f"Training CPU time of the scored runs: {c['cpu_hours']:.2f} h (each run's training time "
+                  f"times its torch threads).", ""]
         for stage, per_metric in c["stages"].items():
             title = "full model" if stage == "final" else "its RPN alone (first stage of the same runs)"
             lines += [f"{title}:", "", "| metric | " + " | ".join(f"{s} steps" for s in steps) + " | curve |",

@@ -362,7 +362,8 @@ class Trainer:
                 print(file=sys.stderr)
         self.save()
         return {"global_step": self.global_step, "epoch": self.epoch, "stopped_early": stopped_early,
-                "terminated": self._stop_requested, "seconds": time.monotonic() - start_time}
+                "terminated": self._stop_requested, "seconds": time.monotonic() - start_time,
+                "elapsed_seconds": self._elapsed()}
 
     def _on_sigterm(self, signum, frame) -> None:
         self._stop_requested = True
