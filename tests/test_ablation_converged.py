@@ -74,7 +74,10 @@ def _record(car: float, steps: int, seed: int) -> dict:
                 "Cyclist": {d: {"R40": {"moderate": 30.0}} for d in ("3d", "bev")}}
     return {"status": "ok", "seed": seed, "steps": steps, "epochs": steps // 50,
             "train_seconds": 900.0, "train_elapsed_seconds": 1800.0, "threads": 2,
-            "final": stage(car), "first_stage": stage(car - 3.0)}
+            "final": stage(car), "first_stage": stage(car - 3.0),
+            "recall": {"thresholds": [0.3, 0.5, 0.7],
+                       "final": {"all": {"0.3": 0.9, "0.5": 0.8, "0.7": 0.5 + 0.01 * seed}},
+                       "proposals": {"all": {"0.3": 0.95, "0.5": 0.9, "0.7": None}}}}
 
 
 class StandIn:
@@ -119,6 +122,9 @@ def test_converged_protocol_runs_curves_then_only_the_missing_seeds_at_the_budge
     assert "the slowest row, multi-head attention, is flat from there" in md
     assert "not flat" not in md and "Not converged" not in md
     assert "--protocol converged" in md
+    # recall in percent over the three seeds at the budget; a rate no run scored stays empty
+    assert "| vector attention (paper) | 3 | 95.00 ± 0.00 | 90.00 ± 0.00 | – | 90.00 ± 0.00 | 80.00 ± 0.00 | " \
+           "51.00 ± 1.00 |" in md
     curves = json.loads((tmp_path / "attention" / "curves" / "curves.json").read_text())
     assert curves["steps"] == BUDGETS and curves["seeds"] == [0, 1, 2]
     assert (curve_run_dir(tmp_path / "attention" / "curves", "vector", 400, 2) / "metrics.json").is_file()

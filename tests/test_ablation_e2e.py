@@ -71,6 +71,12 @@ def test_each_experiment_end_to_end_on_a_tiny_budget(experiment, tiny_world, tmp
         assert sorted(p.name for p in (run / "eval" / "final").iterdir()) == ["000002.txt", "000003.txt"]
         two_stage = m.key != "second"
         assert (metrics["first_stage"] is not None) == two_stage, m.key
+        # recall scored on the real model: proposals for two-stage rows only, rates in [0, 1]
+        assert metrics["recall_error"] is None and (metrics["recall"]["proposals"] is not None) == two_stage
+        rates = [v for which in ("final", "proposals") if metrics["recall"][which]
+                 for v in metrics["recall"][which]["all"].values()]
+        assert rates and all(0.0 <= v <= 1.0 for v in rates), (m.key, rates)
+        assert sum(metrics["recall"]["gt"].values()) > 0
     md = (tmp_path / experiment / "report.md").read_text()
     assert all(f"| {m.label} | 1 |" in md for m in EXPERIMENTS[experiment].methods)
 

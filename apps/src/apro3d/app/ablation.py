@@ -340,6 +340,12 @@ def _evaluate(cfg, model, run_path: Path) -> dict[str, Any]:
                                                 stages=("first_stage",))["first_stage"]
         except Exception as exc:  # noqa: BLE001 - the full model's numbers stand without it
             out["first_stage_error"] = f"{type(exc).__name__}: {exc}"
+    from .recall import recall_split
+
+    try:  # the proposals' and the final boxes' recall at 3D IoU 0.3 / 0.5 / 0.7
+        out["recall"], out["recall_error"] = recall_split(detector, cfg.data.val_split), None
+    except Exception as exc:  # noqa: BLE001 - as for the first stage
+        out["recall"], out["recall_error"] = None, f"{type(exc).__name__}: {exc}"
     return out
 
 

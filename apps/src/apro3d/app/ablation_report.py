@@ -121,6 +121,21 @@ def build_report(experiment, exp_dir: str | os.PathLike, seeds: Sequence[int],
                 out[s] = {column_key(c, d): _ap(r[name], c, d) for c, d in columns}
         return out
 
+    def recall(key: str) -> dict[str, dict[str, Any]] | None:
+        """set (``proposals``, ``final``) -> IoU threshold -> cells over the seeds that scored recall,
+        in percent (class-agnostic, every ground-truth box of val)."""
+        scored = {s: r["recall"] for s, r in runs[key].items() if r["status"] == "ok" and r.get("recall")}
+        if not scored:
+            return None
+        out = {}
+        for which in ("proposals", "final"):
+            per = {s: rec[which]["all"] for s, rec in scored.items() if rec.get(which)}
+            if per:
+                ths = next(iter(per.values())).keys()
+                out[which] = {t: _cells({s: (None if v.get(t) is None else 100.0 * v[t]) for s, v in per.items()})
+                              for t in ths}
+        return out
+
     rows = []
     for m in experiment.methods:
         final, first = stage(m.key, "final"), stage(m.key, "first_stage")
@@ -137,6 +152,7 @@ def build_report(experiment, exp_dir: str | os.PathLike, seeds: Sequence[int],
             "steps": {str(s): r.get("steps") for s, r in runs[m.key].items() if r["status"] == "ok"},
             "train_seconds": {str(s): r.get("train_seconds") for s, r in runs[m.key].items() if r["status"] == "ok"},
             "epochs": {str(s): r.get("epochs") for s, r in runs[m.key].items() if r["status"] == "ok"},
+            "recall": recall(m.key),
             "cpu_hours": math.fsum(cpu_seconds(r) for r in runs[m.key].values() if r["status"] == "ok") / 3600.0,
         })
     gains = []
@@ -189,6 +205,28 @@ def _effort(report: Mapping[str, Any]) -> str:
     span = (lambda lo, hi, f: f(lo) if f(lo) == f(hi) else f"{f(lo)}–{f(hi)}")  # noqa: E731
     return (f" Trained per run: {span(min(steps), max(steps), str)} steps, "
             f"{span(min(secs), max(secs), lambda v: f'{v / 60:.1f}')} min of training.")
+
+
+def _recall_lines(report: Mapping[str, Any]) -> list[str]:
+    """A table of the proposals' and the final boxes' recall per row, where the runs scored it."""
+    rows = [r for r in report["rows"] if r.get("recall")]
+    if not rows:
+        return []
+    ths = list(next(iter(rows[0]["recall"].values())).keys())
+    head = " | ".join([*(f"proposals {t}" for t in ths), *(f"final {t}" for t in ths)])
+    lines = ["", "Recall (%) of every val ground-truth box at 3D IoU thresholds, class-agnostic (OpenPCDet's "
+             "`recall_roi` / `recall_rcnn`): the RPN's proposals handed to the refiner, and the final boxes "
+             "(one-stage models: final only):", "", f"| method | n | {head} |", "|" + "---|" * (2 + 2 * len(ths))]
+    for r in rows:
+        cells, n = [], 0
+        for which in ("proposals", "final"):
+            per = r["recall"].get(which)
+            for t in ths:
+                cell = per.get(t) if per else None
+                cells.append(_fmt(cell) if cell else "–")
+                n = max(n, cell["n"] if cell else 0)
+        lines.append(f"| {r['label']} | {n} | {' | '.join(cells)} |")
+    return lines
 
 
 def _protocol_lines(report: Mapping[str, Any]) -> list[str]:
@@ -264,6 +302,7 @@ def format_markdown(report: Mapping[str, Any]) -> str:
             unflat = [k for k in (g["minuend"], g["subtrahend"]) if k in flatness and not flatness[k]["flat"]]
             label = g["label"] + (" (**a row not flat**)" if unflat else "")
             lines.append(f"| {label} | {g['n']} | {' | '.join(_fmt(g['values'][k], True) for k in keys)} |")
+    lines += _recall_lines(report)
     paper = PAPER.get(report["experiment"], ())
     if paper:
         paper_cols = [column_key(c, d) for c, d in COLUMNS]
