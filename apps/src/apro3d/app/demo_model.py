@@ -70,9 +70,11 @@ def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def config_differences(trained: dict, shipped: dict, allowed: frozenset[str] = BUDGET_KEYS) -> list[str]:
+def config_differences(trained: dict, shipped: dict, allowed: frozenset[str] = BUDGET_KEYS,
+                       names: tuple[str, str] = ("trained", "shipped")) -> list[str]:
     """Keys (dotted) whose values differ between two config dicts, apart from ``allowed``; each entry
-    reads ``key: trained=... shipped=...``. Lists / tuples compare by value."""
+    reads ``key: trained=... shipped=...`` (``names`` label the two sides). Lists / tuples compare by
+    value."""
     a, b = _flatten(trained), _flatten(shipped)
     out = []
     for key in sorted(set(a) | set(b)):
@@ -84,7 +86,7 @@ def config_differences(trained: dict, shipped: dict, allowed: frozenset[str] = B
         if isinstance(vb, tuple):
             vb = list(vb)
         if va != vb:
-            out.append(f"{key}: trained={va!r} shipped={vb!r}")
+            out.append(f"{key}: {names[0]}={va!r} {names[1]}={vb!r}")
     return out
 
 

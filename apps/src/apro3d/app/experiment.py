@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from apro3d.roi_refiners.postprocess import PostProcessConfig as RefinedPostProcessConfig
 
 from .architectures import ARCHITECTURES, get_architecture, resolve
-from .config import ConfigError, apply_overrides, build, load_yaml
+from .config import ConfigError, apply_overrides, build, load_yaml, to_dict
 from .optim import OptimConfig
 from .trainer import TrainConfig
 
@@ -154,8 +154,15 @@ class AppConfig:
 
 
 def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> AppConfig:
-    """Read a YAML config (and its ``_base_`` chain), apply ``key=value`` overrides, validate strictly."""
-    data = apply_overrides(load_yaml(path), overrides)
+    """Read a YAML config (and its ``_base_`` chain), apply ``key=value`` overrides, validate strictly.
+    The ``train`` and ``optim`` sections have defaults for every key: a key a YAML leaves out (e.g.
+    ``train.freeze_rpn``) can still be ``--set``; a key of no section (a typo) is refused."""
+    data = dict(load_yaml(path))
+    for section, cls in (("train", TrainConfig), ("optim", OptimConfig)):
+        given = data.get(section)
+        if given is None or isinstance(given, Mapping):
+            data[section] = {**to_dict(cls()), **(given or {})}
+    data = apply_overrides(data, overrides)
     try:
         return build(AppConfig, data)
     except ConfigError as exc:

@@ -19,18 +19,21 @@ __all__ = ["recalibrate_batchnorm"]
 
 @torch.no_grad()
 def recalibrate_batchnorm(model: nn.Module, batches: Iterable[Any], forward: Callable[[nn.Module, Any], Any]) -> int:
-    """Reset every BatchNorm's running statistics and re-estimate them as the cumulative average over
-    ``batches`` (``forward(model, batch)`` runs the model in training mode). Returns the batch count.
+    """Reset the running statistics of every BatchNorm that ``model.train()`` puts in training mode and
+    re-estimate them as the cumulative average over ``batches`` (``forward(model, batch)`` runs the
+    model in training mode). Returns the batch count.
 
     Dropout and other train-time randomness run as in training; weights are not touched.
     """
-    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-    saved = [(m, m.momentum) for m in norms]
     was_training = model.training
+    model.train()
+    # a BatchNorm that stays in eval mode in training (a frozen part, see TwoStageDetector.freeze_rpn)
+    # keeps its statistics
+    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training]
+    saved = [(m, m.momentum) for m in norms]
     for m in norms:
         m.reset_running_stats()
         m.momentum = None  # cumulative moving average: the plain mean over the batches seen
-    model.train()
     count = 0
     try:
         for batch in batches:

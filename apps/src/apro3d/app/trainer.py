@@ -72,6 +72,11 @@ class TrainConfig:
     tensorboard: bool = False
     progress: bool = True
     keep_checkpoints: int = 5  # newest epoch_<k>.pt kept besides last.pt (0: only last.pt)
+    #: an apro3d checkpoint whose RPN (a one-stage model, or the ``rpn.`` part of a two-stage one, of
+    #: the same RPN config) initialises this model's RPN before training
+    init_rpn_from: str | None = None
+    #: two-stage models: keep the RPN fixed (no gradients, BatchNorm statistics frozen), train the refiner
+    freeze_rpn: bool = False
 
     def __post_init__(self) -> None:
         if type(self.keep_checkpoints) is not int or self.keep_checkpoints < 0:

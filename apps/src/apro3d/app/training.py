@@ -25,7 +25,7 @@ from .experiment import (
 )
 from .trainer import Trainer, distributed_context, finish_distributed, is_run_file
 
-__all__ = ["make_trainer", "train", "clear_run"]
+__all__ = ["make_trainer", "train", "clear_run", "init_rpn"]
 
 
 def make_trainer(cfg: AppConfig, out: str | os.PathLike) -> Trainer:
@@ -35,8 +35,42 @@ def make_trainer(cfg: AppConfig, out: str | os.PathLike) -> Trainer:
     # train.seed alone decides them (the trainer seeds it again for the model's own randomness)
     torch.manual_seed(cfg.train.seed)
     model = build_model(cfg.model)
+    if cfg.train.init_rpn_from is not None:
+        init_rpn(model, cfg, cfg.train.init_rpn_from)
+    if cfg.train.freeze_rpn:
+        if not hasattr(model, "freeze_rpn"):
+            raise ValueError(f"train.freeze_rpn: expected a two-stage architecture (an RPN and a refiner), "
+                             f"got {cfg.model.architecture!r}")
+        model.freeze_rpn()
     return Trainer(model, dataset, collate_for_model, model_loss, train=cfg.train, optim=cfg.optim,
                    out_dir=out, architecture=cfg.model.architecture, extra_state={"config": to_dict(cfg)})
+
+
+def init_rpn(model: torch.nn.Module, cfg: AppConfig, path: str | os.PathLike) -> None:
+    """Load the RPN of the apro3d checkpoint ``path`` (its ``rpn.`` weights: a one-stage model's, or a
+    two-stage model's without its refiner) into ``model``'s RPN. The checkpoint's RPN config must equal
+    ``cfg.model.rpn`` key by key: weights of the same shapes under another voxel size or anchor set
+    would load and be silently wrong."""
+    from .checkpoint import load_checkpoint
+    from .demo_model import config_differences
+
+    data = load_checkpoint(path)
+    theirs = (data.get("config") or {}).get("model", {}).get("rpn")
+    if theirs is None:
+        raise ValueError(f"train.init_rpn_from: {path}: the checkpoint carries no config to check its RPN against")
+    diff = config_differences(theirs, to_dict(cfg.model)["rpn"], allowed=frozenset(), names=("checkpoint", "config"))
+    if diff:
+        raise ValueError(f"train.init_rpn_from: {path}: its RPN config differs from model.rpn: {'; '.join(diff[:5])}"
+                         + (f" (and {len(diff) - 5} more)" if len(diff) > 5 else ""))
+    state = data["model"]
+    if any(k.startswith("rpn.") for k in state):  # the RPN part (of a two-stage model: not the refiner's)
+        state = {k[len("rpn."):]: v for k, v in state.items() if k.startswith("rpn.")}
+    target = model.rpn if isinstance(getattr(model, "rpn", None), torch.nn.Module) else model
+    try:
+        target.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ValueError(f"train.init_rpn_from: {path}: its RPN weights do not fit model.rpn "
+                         f"({str(exc).splitlines()[0]})") from None
 
 
 def clear_run(out: str | os.PathLike) -> list[Path]:

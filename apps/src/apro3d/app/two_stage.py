@@ -51,6 +51,25 @@ class TwoStageDetector(nn.Module):
         self.rpn = rpn
         self.refiner = refiner
         self.post_processing = post_processing or PostProcessConfig()
+        self.rpn_frozen = False
+
+    def freeze_rpn(self) -> TwoStageDetector:
+        """Train the refiner alone on a fixed RPN: the RPN's parameters stop requiring gradients and its
+        BatchNorm layers stay in eval mode (running statistics fixed) whatever ``train()`` says; the
+        RPN still runs its training-time proposal settings and losses (constants then: logged, not
+        learned from). For the check "the refiner on a frozen, converged RPN vs that RPN's own head"."""
+        for p in self.rpn.parameters():
+            p.requires_grad_(False)
+        self.rpn_frozen = True
+        return self.train(self.training)
+
+    def train(self, mode: bool = True) -> TwoStageDetector:
+        super().train(mode)
+        if self.rpn_frozen:
+            for m in self.rpn.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+        return self
 
     def forward(self, points: Tensor | PointBatch, batch_size: int | None = None,
                 gt: GroundTruth | None = None) -> TwoStageOutput:
