@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import shapely
 import trimesh
-from hypothesis import HealthCheck, Phase, find, given, settings
+from hypothesis import HealthCheck, Phase, example, find, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection, cKDTree
@@ -479,9 +479,16 @@ def _faces_exclusive_mask(points, boxes_):
     return (np.abs(local) < boxes_[None, :, 3:6] / 2).all(axis=-1)
 
 
-def test_a_flipped_heading_is_caught():
-    @DEFAULT_BUDGET
+# a pair whose BEV IoU changes when both headings flip (0.2021 -> 0.1756): the search must catch the
+# flip, and this example makes sure it is always tried (the random search missed it once in ~10 runs)
+_FLIP_COUNTEREXAMPLE = (np.array([0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.3]), np.array([1.5, 1.0, 0.0, 4.0, 2.0, 1.5, -0.2]))
+
+
+@pytest.mark.parametrize("phases", [[Phase.explicit, Phase.generate], [Phase.explicit]])
+def test_a_flipped_heading_is_caught(phases):
+    @settings(DEFAULT_BUDGET, phases=phases)  # the example alone must fail the check too
     @given(pair=box_pairs())
+    @example(pair=_FLIP_COUNTEREXAMPLE)
     def check(pair):
         assert_matches(_heading_flipped_iou_bev, reference_iou_bev, pair[0][None], pair[1][None], atol=1e-6)
 
