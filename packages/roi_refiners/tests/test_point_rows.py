@@ -8,6 +8,7 @@ gradients, running statistics), explicitly repeated rows for the multiplicity we
 from __future__ import annotations
 
 from dataclasses import replace
+from functools import partial
 from types import SimpleNamespace
 
 import pytest
@@ -238,7 +239,8 @@ def test_encoder_on_distinct_rows_equals_the_dense_layout(kw):
 
 
 @pytest.mark.parametrize("act", ["relu", "gelu"])
-@pytest.mark.parametrize("op", [bn_act_linear, narrow_bn_act_linear])
+@pytest.mark.parametrize("op", [bn_act_linear, narrow_bn_act_linear, partial(narrow_bn_act_linear, chunk=4)],
+                         ids=["bn_act_linear", "narrow", "narrow_chunk4"])
 def test_fused_operators_pass_gradcheck(act, op):
     g = torch.Generator().manual_seed(4)
     roi = torch.tensor([0, 0, 1, 1, 1, 2])
@@ -289,7 +291,8 @@ def test_compact_position_terms_equal_the_full_input(mode):
 
 @pytest.mark.parametrize("act", ["relu", "gelu"])
 @pytest.mark.parametrize("weighted", [False, True])
-def test_narrow_bn_act_linear_equals_torch_modules_on_repeated_rows(act, weighted):
+@pytest.mark.parametrize("chunk", [None, 5, 1])  # one chunk; 5 + 5 + 2 rows; a row at a time
+def test_narrow_bn_act_linear_equals_torch_modules_on_repeated_rows(act, weighted, chunk):
     # oracle: nn.Sequential on the dense rows (every distinct row repeated by its multiplicity), in
     # float64: values, gradients of x and of every parameter, running statistics; then eval
     g = torch.Generator().manual_seed(6)
@@ -305,7 +308,7 @@ def test_narrow_bn_act_linear_equals_torch_modules_on_repeated_rows(act, weighte
     ours.load_state_dict(ref.state_dict())
     xd = x.detach().repeat_interleave(rep, 0).requires_grad_(True)
     want = ref(xd)
-    got = narrow_bn_act_linear(x, ours[0].weight, ours[1], act, ours[3].weight, rows)
+    got = narrow_bn_act_linear(x, ours[0].weight, ours[1], act, ours[3].weight, rows, chunk=chunk)
     torch.testing.assert_close(got.repeat_interleave(rep, 0), want, rtol=1e-10, atol=1e-12)
     up = torch.randn(n_rows, 5, generator=g, dtype=torch.float64)
     (want * up.repeat_interleave(rep, 0)).sum().backward()

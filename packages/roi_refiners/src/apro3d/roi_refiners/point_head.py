@@ -20,7 +20,7 @@ from apro3d.box_ops import PointResidualCoder, points_in_boxes, points_to_box_fr
 from apro3d.box_ops.structures import FeatureSpec, GroundTruth, PointFeatures
 
 from .losses import smooth_l1
-from .point_rows import linear_moments, row_moments, update_running_stats, uses_batch_stats
+from .point_rows import linear_moments, moments_bn_act_linear, row_moments, update_running_stats, uses_batch_stats
 
 __all__ = ["AuxiliaryPointHeadConfig", "AuxiliaryPointHead", "branch_on_rows", "sigmoid_focal_loss"]
 
@@ -99,6 +99,17 @@ def branch_on_rows(branch: nn.Sequential, x: Tensor, index: Tensor, moments: tup
     return out
 
 
+def _branch_on_all_rows(branch: nn.Sequential, x: Tensor, moments: tuple[Tensor, Tensor]) -> Tensor:
+    """``branch(x)`` for a ``Linear (no bias), BatchNorm1d, ReLU, Linear`` branch; in training through
+    :func:`moments_bn_act_linear` (statistics from x's shared moments, rows in cache-sized chunks: no
+    (N, hidden) tensor is formed)."""
+    l1, bn, _, l2 = branch
+    if not uses_batch_stats(bn):
+        return branch(x)
+    out = moments_bn_act_linear(x, moments, x.shape[0], l1.weight, bn, "relu", l2.weight)
+    return out if l2.bias is None else out + l2.bias
+
+
 def _branch(c_in: int, hidden: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(
         nn.Linear(c_in, hidden, bias=False),
@@ -169,7 +180,10 @@ class AuxiliaryPointHead(nn.Module):
         """The three auxiliary losses ``aux_cls``, ``aux_part``, ``aux_center``."""
         cfg = self.config
         xyz, bi, x = self.point_rows(features)
-        cls = self.cls(x).squeeze(-1)
+        # every branch's BatchNorm statistics are those of all rows of x, from x's moments (shared)
+        batch_stats = any(uses_batch_stats(b[1]) for b in (self.cls, self.part, self.center))
+        moments = row_moments(x) if batch_stats else (None, None)
+        cls = _branch_on_all_rows(self.cls, x, moments).squeeze(-1)
         fg, ignore, part_t, center_t = self.targets(xyz.detach(), bi, gt)
         n_pos = max(int(fg.sum()), 1)
         weights = (~ignore).to(cls.dtype) / n_pos
@@ -177,8 +191,6 @@ class AuxiliaryPointHead(nn.Module):
         # the part and centre losses read foreground points only: those branches run on them alone
         # (their BatchNorm statistics still come from all points, as in the official head)
         idx = fg.nonzero().view(-1)
-        batch_stats = uses_batch_stats(self.part[1]) or uses_batch_stats(self.center[1])
-        moments = row_moments(x) if batch_stats else (None, None)
         part = branch_on_rows(self.part, x, idx, moments)
         center = branch_on_rows(self.center, x, idx, moments)
         bce = F.binary_cross_entropy_with_logits(part, part_t[idx].clamp(0.0, 1.0), reduction="none")

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-__all__ = ["PointRows", "dense_rows", "bn_act_linear", "narrow_bn_act_linear", "position_mlp", "segment_softmax_sum",
-           "row_moments", "linear_moments"]
+__all__ = ["PointRows", "dense_rows", "bn_act_linear", "narrow_bn_act_linear", "moments_bn_act_linear",
+           "position_mlp", "segment_softmax_sum", "row_moments", "linear_moments", "CHUNK_BYTES"]
 
 
 @dataclass(frozen=True)
@@ -215,74 +215,118 @@ def _folded_bn_act_linear(x: Tensor, w1: Tensor, bn: nn.BatchNorm1d, act: str, w
     return _act_forward(torch.addmm(shift, x, (w1 * scale.unsqueeze(1)).T), act) @ w2.T
 
 
-class _NarrowLinearBatchNormActLinear(torch.autograd.Function):
-    """``act(BatchNorm_train(x @ w1.T)) @ w2.T`` for an input x (U, K) of few columns (the position
-    MLP's 3 or 30), weighted batch statistics; saves x and (K, K) moments, no (U, H) tensor.
+#: bytes of one chunk's (rows, H) tensors in the moment-based operator: small enough to stay in a CPU
+#: core's L2 cache, so that no (U, H) tensor is formed, allocated or streamed through memory
+CHUNK_BYTES = 1 << 20
 
-    y = x @ w1.T is linear in x, so its batch statistics follow from x's: mean_y = w1 mean_x and
-    var_y = diag(w1 Σ_x w1ᵀ) (Σ_x the covariance, from the centred rows); BatchNorm's affine map folds
-    into the first matmul, ``pre = x @ (s·w1)ᵀ + (β - mean_y·s)`` with s = γ·rstd; backward recomputes
-    ``pre`` from x (K multiply-adds per value) and reduces every (U, H) product to (H, K) ones.
+
+def _chunk_rows(x: Tensor, h: int, chunk: int | None) -> int:
+    if chunk is not None:
+        if chunk < 1:
+            raise ValueError(f"chunk: expected a row count >= 1 (or None), got {chunk}")
+        return chunk
+    if x.device.type != "cpu":  # one launch per operation on an accelerator
+        return max(1, x.shape[0])
+    return max(64, CHUNK_BYTES // (x.element_size() * h))
+
+
+class _MomentsBatchNormActLinear(torch.autograd.Function):
+    """``act(BatchNorm_train(x @ w1.T)) @ w2.T`` with the batch statistics of y = x @ w1.T taken from
+    x's moments (``mean_x`` (K,), biased covariance ``cov_x`` (K, K), both inputs: their gradients
+    flow back through whatever computed them, e.g. :func:`row_moments` over weighted rows), in
+    chunks of rows: no (U, H) tensor is formed in forward or backward.
+
+    y is linear in x, so mean_y = w1 mean_x and var_y = diag(w1 Σ_x w1ᵀ); BatchNorm's affine map folds
+    into the first matmul, ``pre = x @ (s·w1)ᵀ + (β - mean_y·s)`` with s = γ·rstd. Backward recomputes
+    each chunk's ``pre`` and reduces its (chunk, H) products to (H, K) and (H,) sums: with
+    P = Σ dpre xᵀ and b = Σ dpre, d s = rowsum(P∘w1) - b·mean_y, and from s, mean_y and var_y the
+    gradients of γ, β, w1, mean_x and cov_x. A row's upstream gradient already sums over the dense
+    copies it stands for, so the rows' multiplicities enter through the moments alone.
     """
 
     @staticmethod
-    def forward(ctx, x, w1, weight, n, gamma, beta, w2, eps, act):
-        mean_x, cov = row_moments(x, weight, n)
-        mean, var = linear_moments(w1, mean_x, cov)
+    def forward(ctx, x, mean_x, cov_x, w1, gamma, beta, w2, eps, act, chunk):
+        mean, var = linear_moments(w1, mean_x, cov_x)
         rstd = torch.rsqrt(var + eps)
         scale = gamma * rstd
-        pre = torch.addmm(beta - mean * scale, x, (w1 * scale.unsqueeze(1)).T)
-        out = _act_forward(pre, act) @ w2.T
-        ctx.save_for_backward(x, w1, weight, mean_x, cov, rstd, gamma, beta, w2)
-        ctx.n, ctx.act = n, act
+        shift = beta - mean * scale
+        ws = w1 * scale.unsqueeze(1)
+        out = x.new_empty((x.shape[0], w2.shape[0]))
+        for a in range(0, x.shape[0], chunk):
+            pre = torch.addmm(shift, x[a:a + chunk], ws.T)
+            torch.mm(_act_forward(pre, act), w2.T, out=out[a:a + chunk])
+        ctx.save_for_backward(x, mean_x, cov_x, w1, gamma, beta, w2)
+        ctx.eps, ctx.act, ctx.chunk = eps, act, chunk
         ctx.mark_non_differentiable(mean, var)
         return out, mean, var
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out, _gm, _gv):
-        x, w1, weight, mean_x, cov, rstd, gamma, beta, w2 = ctx.saved_tensors
-        n, act = ctx.n, ctx.act
-        scale = gamma * rstd
-        mean = w1 @ mean_x
-        pre = torch.addmm(beta - mean * scale, x, (w1 * scale.unsqueeze(1)).T)
-        dpre, grad_w2 = _act_linear_backward(grad_out, w2, pre, act, ctx.needs_input_grad[6])
-        del pre
-        grad_beta = dpre.sum(0)
-        xc = x - mean_x
-        a = dpre.T @ xc  # (H, K): Σ_u dpre_u (x_u - mean_x)ᵀ
-        # Σ dpre·x̂ with x̂ = (y - mean)·rstd = w1 (x - mean_x)·rstd
-        grad_gamma = (a * w1).sum(1) * rstd
-        # dense rows: dy_j = s·(dpre_j - mean(dpre) - x̂_j·mean(dpre·x̂)); a row standing for w copies
-        # gets the sum over them. Then dw1 = Σ dy xᵀ = s·a - s·rstd·grad_gamma·(w1 Σ_x), and
-        # dx = dy @ w1 = dpre @ (s·w1) - w·(s·mean(dpre)) @ w1 - w·(x - mean_x) @ (w1ᵀ (c/n) w1), c = s·rstd·Σ dpre·x̂
-        c = scale * rstd * grad_gamma
-        grad_w1 = None
-        if ctx.needs_input_grad[1]:
-            grad_w1 = a * scale.unsqueeze(1) - (w1 @ cov) * c.unsqueeze(1)
-        grad_x = None
-        if ctx.needs_input_grad[0]:
-            per_row = torch.addmm((scale * grad_beta / n) @ w1, xc, w1.T @ (w1 * (c / n).unsqueeze(1)))
-            if weight is not None:
-                per_row.mul_(weight.unsqueeze(1))
-            grad_x = torch.addmm(per_row.neg_(), dpre, w1 * scale.unsqueeze(1))
+        x, mean_x, cov_x, w1, gamma, beta, w2 = ctx.saved_tensors
+        act, chunk = ctx.act, ctx.chunk
         need = ctx.needs_input_grad
-        return (grad_x, grad_w1, None, None, grad_gamma if need[4] else None, grad_beta if need[5] else None,
-                grad_w2, None, None)
+        mean, var = linear_moments(w1, mean_x, cov_x)
+        rstd = torch.rsqrt(var + ctx.eps)
+        scale = gamma * rstd
+        shift = beta - mean * scale
+        ws = w1 * scale.unsqueeze(1)
+        p_sum = w1.new_zeros(w1.shape)  # Σ dpre xᵀ (H, K)
+        b_sum = w1.new_zeros(w1.shape[0])  # Σ dpre (H,)
+        grad_w2 = torch.zeros_like(w2) if need[6] else None
+        grad_x = torch.empty_like(x) if need[0] else None
+        for a in range(0, x.shape[0], chunk):
+            xa = x[a:a + chunk]
+            pre = torch.addmm(shift, xa, ws.T)
+            dpre, gw2 = _act_linear_backward(grad_out[a:a + chunk], w2, pre, act, need[6])
+            del pre
+            if gw2 is not None:
+                grad_w2 += gw2
+            b_sum += dpre.sum(0)
+            p_sum.addmm_(dpre.T, xa)
+            if grad_x is not None:
+                torch.mm(dpre, ws, out=grad_x[a:a + chunk])
+        d_scale = (p_sum * w1).sum(1) - b_sum * mean  # Σ dpre (y - mean_y)
+        d_mean = -scale * b_sum
+        d_var = -0.5 * d_scale * scale * rstd * rstd  # ds/dvar = -s / (2 (var + eps))
+        grad_w1 = None
+        if need[3]:
+            grad_w1 = (p_sum * scale.unsqueeze(1) + torch.outer(d_mean, mean_x)
+                       + (w1 @ cov_x) * (2.0 * d_var).unsqueeze(1))
+        grad_mean_x = w1.T @ d_mean if need[1] else None
+        grad_cov = (w1.T * d_var) @ w1 if need[2] else None
+        return (grad_x, grad_mean_x, grad_cov, grad_w1, d_scale * rstd if need[4] else None,
+                b_sum if need[5] else None, grad_w2, None, None, None)
 
 
-def narrow_bn_act_linear(x: Tensor, w1: Tensor, bn: nn.BatchNorm1d, act: str, w2: Tensor, rows: PointRows) -> Tensor:
-    """:func:`bn_act_linear` for an input of few columns (x: (U, K), K much smaller than H): the same
-    function, computed without forming ``x @ w1.T`` apart from the pre-activations (see
-    ``_NarrowLinearBatchNormActLinear``)."""
+def moments_bn_act_linear(x: Tensor, moments: tuple[Tensor, Tensor], n: int, w1: Tensor, bn: nn.BatchNorm1d,
+                          act: str, w2: Tensor, chunk: int | None = None) -> Tensor:
+    """``act(bn(x @ w1.T)) @ w2.T`` for rows x (U, K) whose dense batch (n rows) has the column moments
+    ``moments = (mean, biased covariance)`` of :func:`row_moments` (shared by every branch on the same
+    x); in training the BatchNorm's statistics come from them and its running statistics are updated
+    as ``nn.BatchNorm1d`` updates them, computed ``chunk`` rows at a time (default: a CPU cache's
+    worth, all rows on an accelerator; see ``_MomentsBatchNormActLinear``). In eval the BatchNorm is
+    folded into ``w1``."""
     if not uses_batch_stats(bn):
         return _folded_bn_act_linear(x, w1, bn, act, w2)
-    n = _check_batch(rows)
-    out, mean, var = _NarrowLinearBatchNormActLinear.apply(
-        x, w1, rows.weight, n, bn.weight, bn.bias, w2, bn.eps, act
+    if n <= 1:
+        raise ValueError(f"Expected more than 1 value per channel when training, got input size {n}")
+    out, mean, var = _MomentsBatchNormActLinear.apply(
+        x, moments[0], moments[1], w1, bn.weight, bn.bias, w2, bn.eps, act, _chunk_rows(x, w1.shape[0], chunk)
     )
     update_running_stats(bn, mean, var, n)
     return out
+
+
+def narrow_bn_act_linear(x: Tensor, w1: Tensor, bn: nn.BatchNorm1d, act: str, w2: Tensor, rows: PointRows,
+                         chunk: int | None = None) -> Tensor:
+    """:func:`bn_act_linear` for an input of few columns (x: (U, K), K much smaller than H): the same
+    function, with the statistics from x's (K, K) moments over the rows' multiplicities and no (U, H)
+    tensor formed (:func:`moments_bn_act_linear`)."""
+    if not uses_batch_stats(bn):
+        return _folded_bn_act_linear(x, w1, bn, act, w2)
+    n = _check_batch(rows)
+    return moments_bn_act_linear(x, row_moments(x, rows.weight, n), n, w1, bn, act, w2, chunk)
 
 
 def position_mlp(mlp: nn.Sequential, rows: PointRows) -> Tensor:
