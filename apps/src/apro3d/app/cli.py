@@ -68,6 +68,23 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_diagnose(args) -> int:
+    from ._io import write_text_atomic
+    from .detector import Detector
+    from .diagnose import diagnose_refiner, format_diagnosis
+
+    detector = Detector.from_checkpoint(args.checkpoint)
+    split = args.split or detector.config.data.val_split
+    out = Path(args.out or Path(args.checkpoint).parent / f"diagnose_{split}")
+    result = diagnose_refiner(detector, split, out)
+    text = format_diagnosis(result)
+    write_text_atomic(out / "diagnosis.md", text)
+    _write_json(out / "diagnosis.json", result)
+    print(text)
+    print(f"written: {out / 'diagnosis.md'}, {out / 'diagnosis.json'}; result files under {out}")
+    return 0
+
+
 def _output_folder(value: str | None, default: str) -> Path:
     out = Path(value or default)
     for parent in (out, *out.parents):
@@ -293,6 +310,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-json")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("diagnose", help="a two-stage checkpoint: its refiner's boxes against its scores",
+                       description="Score the four combinations of {RPN proposals, refined boxes} x {RPN scores, "
+                       "refined scores} through the refiner's post-processing with the KITTI metric, and compare "
+                       "the proposals' 3D IoU before and after refinement: is a refiner's gain (or loss) in its "
+                       "boxes or in its scores? Writes OUT/diagnosis.{md,json} and the result files.")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--split", help="default: the checkpoint config's data.val_split")
+    p.add_argument("--out", help="default: diagnose_SPLIT beside the checkpoint")
+    p.set_defaults(func=cmd_diagnose)
 
     p = sub.add_parser("predict", help="detect objects in one point-cloud file (.bin float32)",
                        description="Detect objects in one raw LiDAR scan. The file is checked against "
